@@ -1,0 +1,11 @@
+# MAgent2 gather (fixed 200x200 map, 495 omnivores), native batched backend.
+_target_: marl_sp.envs.make_env
+name: gather
+backend: magent
+num_envs: 1
+seed: ${seed}
+device: ${device}
+return_state: false
+max_cycles: 500
+minimap_mode: false
+extra_features: false

@@ -1,0 +1,9 @@
+# A random-policy rollout of an env: its episode statistics and throughput.
+# python -m marl_sp.rollout env=battle env.map_size=30 steps=2000
+defaults:
+  - env: adversarial_pursuit
+  - _self_
+
+seed: 0
+device: cpu
+steps: 2000          # env steps per world

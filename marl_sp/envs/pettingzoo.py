@@ -1,0 +1,75 @@
+"""Any PettingZoo parallel env through TorchRL's own ``PettingZooWrapper``, agents grouped by name."""
+
+from __future__ import annotations
+
+import importlib
+import warnings
+from typing import Any
+
+import torch
+from torchrl.envs import EnvBase, SerialEnv
+from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+
+from marl_sp.envs.magent import IMMORTAL_ENVS, MAGENT_ENVS, make_magent_parallel_env
+
+#: Non-MAgent PettingZoo envs known by a short name (any module path works too).
+PETTINGZOO_ENVS: dict[str, str] = {
+    "simple_tag": "mpe2.simple_tag_v3",
+    "simple_adversary": "mpe2.simple_adversary_v3",
+    "simple_spread": "mpe2.simple_spread_v3",
+}
+
+
+def make_parallel_env(name: str, **env_kwargs: Any):
+    """A PettingZoo parallel env by short name (MAgent2 or MPE) or by module path (``pkg.module_v1``)."""
+    if name in MAGENT_ENVS:
+        return make_magent_parallel_env(name, **env_kwargs)
+    module_path = PETTINGZOO_ENVS.get(name, name)
+    if "." not in module_path:
+        raise ValueError(
+            f"Unknown env {name!r}; choices: {sorted(MAGENT_ENVS) + sorted(PETTINGZOO_ENVS)} "
+            "or a PettingZoo module path such as 'pettingzoo.butterfly.pistonball_v6'"
+        )
+    try:
+        module = importlib.import_module(module_path)
+    except ImportError as err:
+        raise ValueError(
+            f"Cannot import PettingZoo env module {module_path!r} for env {name!r}: {err}"
+        ) from err
+    try:
+        return module.parallel_env(**env_kwargs)
+    except TypeError as err:
+        raise ValueError(f"PettingZoo env {name!r} rejected keyword(s) {sorted(env_kwargs)}: {err}") from err
+
+
+def make_pettingzoo_env(
+    name: str,
+    *,
+    num_envs: int = 1,
+    seed: int | None = 0,
+    device: str | torch.device = "cpu",
+    return_state: bool = False,
+    use_mask: bool | None = None,
+    **env_kwargs: Any,
+) -> EnvBase:
+    """``num_envs`` stock ``PettingZooWrapper`` envs in a ``SerialEnv`` (batch size ``[num_envs]``)."""
+    if use_mask is None:
+        use_mask = name in MAGENT_ENVS and name not in IMMORTAL_ENVS
+    make_parallel_env(name, **env_kwargs).close()  # fail here, in this process, on bad keywords
+
+    def make_one() -> EnvBase:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
+            return PettingZooWrapper(
+                env=make_parallel_env(name, **env_kwargs),
+                return_state=return_state,
+                use_mask=use_mask,
+                categorical_actions=True,
+                done_on_any=False,
+                device=device,
+            )
+
+    env = SerialEnv(num_envs, make_one, device=device)
+    if seed is not None:
+        env.set_seed(seed)
+    return env

@@ -1,0 +1,188 @@
+"""The environment layer: specs, backend equivalence, auto-reset, episode statistics, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs.utils import check_env_specs
+
+from marl_sp.envs import MAGENT_ENVS, make_env, make_parallel_env
+from marl_sp.envs.stats import EpisodeStats, mean_records
+
+# Small maps keep every env fast; each still has agents of every group.
+SMALL = {
+    "adversarial_pursuit": dict(map_size=20),
+    "battle": dict(map_size=20),
+    "battlefield": dict(map_size=46),
+    "combined_arms": dict(map_size=16),
+    "gather": {},
+    "tiger_deer": dict(map_size=20),
+}
+
+
+def random_actions(env, generator: torch.Generator):
+    actions = env.full_action_spec.zero()
+    for key in actions.keys(True, True):
+        spec = env.full_action_spec[key]
+        actions.set(key, torch.randint(0, spec.space.n, spec.shape, generator=generator))
+    return actions
+
+
+@pytest.mark.parametrize("name", sorted(MAGENT_ENVS))
+def test_native_backend_passes_check_env_specs(name):
+    env = make_env(name, num_envs=2, return_state=name != "gather", **SMALL[name])
+    check_env_specs(env, seed=0)
+    assert env.batch_size == torch.Size([2])
+    for group, agents in env.group_map.items():
+        assert env.full_action_spec[group, "action"].shape == torch.Size([2, len(agents)])
+
+
+@pytest.mark.parametrize("name", ["adversarial_pursuit", "simple_tag"])
+def test_pettingzoo_backend_passes_check_env_specs(name):
+    kwargs = SMALL.get(name, {})
+    check_env_specs(make_env(name, backend="pettingzoo", num_envs=2, **kwargs), seed=0)
+
+
+def test_groups_follow_agent_name_prefixes():
+    env = make_env("adversarial_pursuit", map_size=20)
+    assert list(env.group_map) == ["predator", "prey"]
+    assert env.group_map["predator"] == [f"predator_{i}" for i in range(5)]
+    assert len(env.group_map["prey"]) == 10
+    obs = env.reset()
+    assert obs["predator", "observation"].shape == (1, 5, 10, 10, 5)
+    assert obs["prey", "observation"].shape == (1, 10, 9, 9, 5)
+    assert obs["predator", "observation"].dtype == torch.float32
+
+
+@pytest.mark.parametrize(
+    "name, kwargs, steps, return_state",
+    [
+        # 250 steps on 100-step episodes: two auto-resets, state included
+        ("adversarial_pursuit", dict(map_size=20, max_cycles=100), 250, True),
+        # agents die one by one here (masks, dead agents' zero observations, ids that shift)
+        ("combined_arms", dict(map_size=16, max_cycles=200), 450, False),
+    ],
+)
+def test_native_and_pettingzoo_backends_agree_step_by_step(name, kwargs, steps, return_state):
+    native = make_env(name, num_envs=2, seed=3, return_state=return_state, **kwargs)
+    stock = make_env(name, backend="pettingzoo", num_envs=2, seed=3, return_state=return_state, **kwargs)
+    td_native, td_stock = native.reset(), stock.reset()
+    assert set(td_native.keys(True, True)) == set(td_stock.keys(True, True))
+    generator = torch.Generator().manual_seed(0)
+    resets = deaths = 0
+    for _ in range(steps):
+        actions = random_actions(native, generator)
+        td_native.update(actions)
+        td_stock.update(actions.clone())
+        out_native, td_native = native.step_and_maybe_reset(td_native)
+        out_stock, td_stock = stock.step_and_maybe_reset(td_stock)
+        for key in out_stock.keys(True, True):
+            a, b = out_native.get(key), out_stock.get(key)
+            assert a.dtype == b.dtype and a.shape == b.shape, key
+            assert torch.equal(a, b), f"{key} differs"
+        for key in td_stock.keys(True, True):
+            assert torch.equal(td_native.get(key), td_stock.get(key)), f"after reset: {key} differs"
+        resets += int(out_native["next", "done"].sum())
+        for group in native.group_map:
+            died = out_native["next", group, "terminated"] & ~out_native["next", group, "truncated"]
+            deaths += int(died.sum())
+    assert resets >= 2
+    if name == "combined_arms":
+        assert deaths > 0, "the equivalence run must include agents that die"
+
+
+def test_global_state_matches_magent_with_agents_dying():
+    # MAgent2's own state() fails once a team is empty, so compare while every team has agents.
+    native = make_env("combined_arms", num_envs=1, seed=5, map_size=16, max_cycles=400, return_state=True)
+    world = make_parallel_env("combined_arms", map_size=16, max_cycles=400)
+    world.reset(seed=5)
+    td = native.reset()
+    world.reset()
+    rng = np.random.default_rng(0)
+    compared, deaths_seen = 0, False
+    for _ in range(300):
+        actions = {
+            g: rng.integers(0, native.full_action_spec[g, "action"].space.n, len(a))
+            for g, a in native.group_map.items()
+        }
+        for g, a in actions.items():
+            td[g, "action"] = torch.as_tensor(a)[None]
+        out = native.step(td)["next"]
+        world.step(
+            {
+                agent: int(actions[agent.rsplit("_", 1)[0]][int(agent.rsplit("_", 1)[1])])
+                for agent in world.agents
+            }
+        )
+        if not all(world.env.get_num(h) for h in world.handles):
+            break
+        assert np.array_equal(world.state(), out["state"][0].numpy())
+        compared += 1
+        deaths_seen |= any(not bool(out[g, "mask"].all()) for g in native.group_map)
+        td = out
+    assert compared > 100
+    assert deaths_seen, "some agent must have died during the comparison"
+
+
+def test_collector_auto_resets_finished_worlds():
+    env = make_env("adversarial_pursuit", num_envs=3, map_size=20, max_cycles=40)
+    collector = Collector(env, None, frames_per_batch=3 * 100, total_frames=3 * 100)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.shape == (3, 100)
+    done = batch["next", "done"].squeeze(-1)
+    assert done.sum(1).tolist() == [2, 2, 2]  # steps 40 and 80 end episodes in every world
+    # after each episode end the next step starts a fresh episode (all agents un-done)
+    assert not batch["predator", "done"][:, 40].any()
+
+
+def test_episode_statistics_hold_adversarial_pursuit_identities():
+    env = make_env("adversarial_pursuit", num_envs=2, map_size=20, max_cycles=100)
+    stats = EpisodeStats.for_env(env, "adversarial_pursuit", tag_penalty=-0.2)
+    collector = Collector(
+        env, None, frames_per_batch=2 * 70, total_frames=2 * 70 * 5
+    )  # episodes straddle batches
+    records = [r for batch in collector for r in stats.update(batch)]
+    collector.shutdown()
+    assert len(records) == 6  # 350 steps per world, 100 per episode
+    for r in records:
+        assert r["predator/attacks"] > 0 and r["predator/hits"] >= 0
+        assert r["predator/team_return"] == pytest.approx(
+            r["predator/hits"] - 0.2 * r["predator/attacks"], abs=1e-3
+        )
+        assert r["prey/team_return"] == pytest.approx(-r["predator/hits"], abs=1e-6)
+        assert r["episode_reward"] == pytest.approx(-0.2 * r["predator/attacks"], abs=1e-3)
+        assert r["predator/reward_per_agent"] == pytest.approx(r["predator/team_return"] / 5)
+    means = mean_records(records)
+    assert means["episodes"] == 6
+    assert means["episode_reward_mean"] == pytest.approx(np.mean([r["episode_reward"] for r in records]))
+
+
+def test_uniform_random_play_matches_reference_hit_rate():
+    # ../shared/NOTES.md: random predators land about 3% of their attacks
+    env = make_env("adversarial_pursuit", num_envs=2, map_size=20, max_cycles=500, seed=1)
+    stats = EpisodeStats.for_env(env, "adversarial_pursuit")
+    collector = Collector(env, None, frames_per_batch=2 * 500, total_frames=2 * 500)
+    means = mean_records([r for batch in collector for r in stats.update(batch)])
+    collector.shutdown()
+    assert 0.01 < means["predator/hit_rate"] < 0.06
+    assert 1200 < means["predator/attacks"] < 1900
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda: make_env("pursuit_of_happiness"), "pursuit_of_happiness"),
+        (lambda: make_env("adversarial_pursuit", backend="gym"), "'gym'"),
+        (lambda: make_env("adversarial_pursuit", map_size=20, tag_penaltyy=-0.2), "tag_penaltyy"),
+        (lambda: make_env("adversarial_pursuit", backend="pettingzoo", colour="red"), "colour"),
+        (lambda: make_env("adversarial_pursuit", num_envs=0), "num_envs"),
+        (lambda: make_env("simple_tag"), "backend='pettingzoo'"),
+    ],
+)
+def test_bad_input_names_the_value_and_the_choices(call, message):
+    with pytest.raises(ValueError, match="choices|must be") as err:
+        call()
+    assert message in str(err.value)
