@@ -103,9 +103,9 @@ class EpisodeStats:
         if self.attack:
             g = self.attack.group
             attacks = float(self._attacks[w])
-            hits = record[f"{g}/team_return"] - self.attack.penalty * attacks
+            hits = float(round(record[f"{g}/team_return"] - self.attack.penalty * attacks))
             record[f"{g}/attacks"] = attacks
-            record[f"{g}/hits"] = float(round(hits))
+            record[f"{g}/hits"] = hits
             record[f"{g}/hit_rate"] = hits / attacks if attacks else 0.0
             self._attacks[w] = 0.0
         return record

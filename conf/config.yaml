@@ -1,0 +1,30 @@
+# python -m marl_sp.train [overrides]  — every group below is chosen by name, e.g. algo=ppo_rllib model=cnn
+defaults:
+  - _self_
+  - env: adversarial_pursuit
+  - algo: ppo_fast
+  - model: mlp
+  - selfplay: none
+  - logger: csv
+  - experiment: default
+
+seed: 0
+device: cpu                 # cpu, cuda, cuda:1 ...
+total_env_steps: 60000      # training budget in env steps (all worlds together)
+train_groups: null          # groups that learn (null: all); the others act with their current policy
+resume: null                # a run dir: continue its last checkpoint there
+checkpoint_every: 5         # iterations between checkpoints (and one at the end)
+progress: true              # the progress bar
+torch_threads: null         # torch intra-op threads (null: torch's default)
+
+hydra:
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${selfplay.name}_s${seed}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.override_dirname}
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [progress, logger, logger.mode]

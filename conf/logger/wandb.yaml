@@ -1,0 +1,11 @@
+# wandb as well as metrics.csv. Offline unless mode=online; it never blocks on a missing network.
+name: wandb
+_target_: marl_sp.loggers.WandbLogger
+project: marl_sp
+entity: null
+mode: offline
+group: ${env.name}-${selfplay.name}
+job_type: ${algo.name}
+name: ${selfplay.name}-s${seed}
+tags: [ "${env.name}", "${algo.name}", "${selfplay.name}" ]
+init_timeout: 30

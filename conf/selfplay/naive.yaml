@@ -1,0 +1,9 @@
+# The paper's naive self-play: menagerie of 10, newest in / oldest out, uniform sampling. Predators only.
+defaults:
+  - gate: fifo
+  - sampler: uniform
+  - role: teammates
+name: naive
+groups: [predator]
+size: 10
+reward_window: 1            # iterations of the candidate's own reward averaged for the gate

@@ -1,0 +1,6 @@
+# A share of the group's agents in every world act with the sampled snapshot (frozen); only the current
+# policy's agents' transitions train it.
+_target_: marl_sp.selfplay.Role
+name: teammates
+frozen_share: 0.5
+resample_every: 1

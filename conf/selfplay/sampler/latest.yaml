@@ -1,0 +1,2 @@
+# Always the newest member.
+_target_: marl_sp.selfplay.LatestSampler

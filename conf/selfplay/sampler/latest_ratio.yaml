@@ -1,0 +1,3 @@
+# ML-Agents' play_against_latest_model_ratio: with probability p the current policy, else a uniform member.
+_target_: marl_sp.selfplay.LatestRatioSampler
+p: 0.5

@@ -1,0 +1,118 @@
+"""Where metrics go: ``metrics.csv`` in the run dir always, and wandb when asked (offline by default)."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import warnings
+from pathlib import Path
+from typing import Any
+
+
+class CSVLogger:
+    """One row per iteration in ``metrics.csv``; a column that appears later widens the file in place.
+
+    ``truncate_after(iteration)`` drops rows past a checkpoint, so a resumed run neither loses nor
+    repeats an iteration.
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self.columns: list[str] = []
+        if self.path.exists():
+            with self.path.open(newline="") as f:
+                self.columns = next(csv.reader(f), [])
+
+    def rows(self) -> list[dict[str, str]]:
+        if not self.path.exists():
+            return []
+        with self.path.open(newline="") as f:
+            return list(csv.DictReader(f))
+
+    def truncate_after(self, iteration: int) -> None:
+        kept = [r for r in self.rows() if int(float(r["iteration"])) <= iteration]
+        self._rewrite(kept)
+
+    def log(self, row: dict[str, Any]) -> None:
+        new = [k for k in row if k not in self.columns]
+        if new:
+            rows = self.rows()
+            self.columns += new
+            self._rewrite(rows)
+        with self.path.open("a", newline="") as f:
+            csv.DictWriter(f, self.columns).writerow({k: _fmt(row.get(k)) for k in self.columns})
+            f.flush()
+            os.fsync(f.fileno())
+
+    def _rewrite(self, rows: list[dict[str, Any]]) -> None:
+        tmp = self.path.with_suffix(".csv.tmp")
+        with tmp.open("w", newline="") as f:
+            writer = csv.DictWriter(f, self.columns)
+            writer.writeheader()
+            writer.writerows({k: r.get(k, "") for k in self.columns} for r in rows)
+        os.replace(tmp, self.path)
+
+    def close(self) -> None:
+        pass
+
+
+def _fmt(value: Any) -> Any:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return ""
+    return value
+
+
+class WandbLogger:
+    """wandb dashboards that never hang: ``offline`` unless the user asks for ``online``.
+
+    An online run that cannot reach the server within ``init_timeout`` seconds falls back to offline
+    (sync it later with ``wandb sync``).
+    """
+
+    def __init__(
+        self,
+        run_dir: str | os.PathLike,
+        config: dict,
+        *,
+        project: str = "marl_sp",
+        entity: str | None = None,
+        mode: str = "offline",
+        group: str | None = None,
+        job_type: str | None = None,
+        name: str | None = None,
+        tags: list[str] | None = None,
+        init_timeout: float = 30.0,
+        resume_id: str | None = None,
+    ) -> None:
+        import wandb
+
+        if mode not in ("offline", "online", "disabled"):
+            raise ValueError(f"Unknown logger.mode {mode!r}; choices: offline, online, disabled")
+        kwargs = dict(
+            project=project,
+            entity=entity,
+            group=group,
+            job_type=job_type,
+            name=name,
+            tags=list(tags or []),
+            config=config,
+            dir=str(run_dir),
+            id=resume_id,
+            resume="allow" if resume_id else None,
+            settings=wandb.Settings(init_timeout=init_timeout, console="off", silent=True),
+        )
+        try:
+            self.run = wandb.init(mode=mode, **kwargs)
+        except Exception as err:  # network failures take many shapes
+            if mode != "online":
+                raise
+            warnings.warn(f"wandb online init failed ({err}); logging offline instead", stacklevel=2)
+            self.run = wandb.init(mode="offline", **kwargs)
+        self.id = self.run.id
+
+    def log(self, row: dict[str, Any]) -> None:
+        self.run.log({k: v for k, v in row.items() if v is not None}, step=int(row["iteration"]))
+
+    def close(self) -> None:
+        self.run.finish()

@@ -1,0 +1,322 @@
+"""PPO with parameter sharing for one group: its actor, critic, GAE, clipped loss and optimizer.
+
+``GroupLearner`` owns everything one team needs to learn from a collector batch: TorchRL's ``GAE`` and
+``ClipPPOLoss`` set to the group's keys, RLlib's adaptive KL penalty where asked (the paper's setup),
+advantages standardised once per group batch, and one Adam optimizer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch.distributions import Categorical, kl_divergence
+from torchrl.modules import ProbabilisticActor
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+from marl_sp.models import ModelFactory
+
+
+@dataclass
+class PPOSettings:
+    """One algorithm preset (``conf/algo/``). Batch sizes count env steps; minibatches agent transitions."""
+
+    name: str = "ppo"
+    frames_per_batch: int = 1000  # env steps per iteration, all worlds together (RLlib's train_batch_size)
+    rollout_fragment: int = 125  # steps per world per iteration; frames_per_batch / rollout_fragment worlds
+    num_epochs: int = 4
+    minibatch_size: int = 4096  # agent transitions per SGD step
+    lr: float = 1e-3
+    gamma: float = 0.99
+    lmbda: float = 0.95
+    clip_epsilon: float = 0.2
+    entropy_coeff: float = 0.05
+    critic_coeff: float = 1.0
+    loss_critic_type: str = "l2"
+    value_clip: float | None = None  # PPO2-style clipping of the value around its old estimate
+    max_grad_norm: float | None = 0.5
+    normalize_advantage: bool = True  # standardise advantages once per group batch (RLlib does)
+    kl_coeff: float = 0.0  # RLlib's KL penalty on top of clipping; 0 disables it
+    kl_target: float = 0.01
+
+    def __post_init__(self) -> None:
+        for key in ("frames_per_batch", "rollout_fragment", "num_epochs", "minibatch_size"):
+            value = getattr(self, key)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"algo.{key} must be a positive integer, got {value!r}")
+        if self.frames_per_batch % self.rollout_fragment:
+            raise ValueError(
+                f"algo.frames_per_batch ({self.frames_per_batch}) must be a multiple of "
+                f"algo.rollout_fragment ({self.rollout_fragment}): each world collects one fragment"
+            )
+        for key in ("lr", "clip_epsilon", "gamma"):
+            if not getattr(self, key) > 0:
+                raise ValueError(f"algo.{key} must be > 0, got {getattr(self, key)!r}")
+        if not 0 <= self.lmbda <= 1 or not 0 < self.gamma <= 1:
+            raise ValueError(f"algo.lmbda and algo.gamma must lie in [0, 1], got {self.lmbda}, {self.gamma}")
+        if self.kl_coeff < 0 or self.entropy_coeff < 0:
+            raise ValueError("algo.kl_coeff and algo.entropy_coeff must be >= 0")
+        if self.loss_critic_type not in ("l2", "l1", "smooth_l1"):
+            raise ValueError(
+                f"Unknown algo.loss_critic_type {self.loss_critic_type!r}; choices: l2, l1, smooth_l1"
+            )
+
+    @property
+    def num_envs(self) -> int:
+        """Worlds stepped together, one rollout fragment each per iteration."""
+        return self.frames_per_batch // self.rollout_fragment
+
+    def check_minibatch(self, group: str, n_agents: int) -> None:
+        """A minibatch larger than the group's whole batch is a configuration error."""
+        batch = self.frames_per_batch * n_agents
+        if self.minibatch_size > batch:
+            raise ValueError(
+                f"algo.minibatch_size ({self.minibatch_size}) is larger than group {group!r}'s batch of "
+                f"{batch} agent transitions (frames_per_batch {self.frames_per_batch} x {n_agents} agents)"
+            )
+
+
+class RLlibClipPPOLoss(ClipPPOLoss):
+    """TorchRL's clipped PPO loss plus RLlib's KL penalty: ``kl_coeff * KL(old || new)``.
+
+    RLlib's PPO adds the penalty on top of ratio clipping and adapts its coefficient once per iteration
+    (x1.5 when the mean KL exceeds twice the target, x0.5 below half of it). The KL is exact for the
+    categorical policy, from the logits the behaviour policy stored at collection time.
+    """
+
+    def __init__(self, *args, logits_key, kl_coeff: float = 0.2, kl_target: float = 0.01, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.logits_key = logits_key
+        self.kl_target = kl_target
+        self.register_buffer("kl_coeff", torch.tensor(float(kl_coeff)))
+        self._dist = None
+
+    def _log_weight(self, tensordict, adv_shape):
+        out = super()._log_weight(tensordict, adv_shape)
+        self._dist = out[1]  # the current policy's distribution, for the KL term
+        return out
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = super().forward(tensordict)
+        old = Categorical(logits=tensordict.get(self.logits_key))
+        kl = kl_divergence(old, self._dist).unsqueeze(-1)
+        self._dist = None
+        mean_kl = self._reduce_loss(kl, tensordict, reduction="mean")
+        out.set("kl", mean_kl.detach())
+        if self.kl_coeff > 0:
+            out.set("loss_kl", self.kl_coeff * mean_kl)
+        return out
+
+    def update_kl_coeff(self, mean_kl: float) -> None:
+        if mean_kl > 2.0 * self.kl_target:
+            self.kl_coeff.mul_(1.5)
+        elif mean_kl < 0.5 * self.kl_target:
+            self.kl_coeff.mul_(0.5)
+
+
+def make_actor(env, group: str, model: ModelFactory) -> ProbabilisticActor:
+    """The group's shared policy as a TorchRL actor over ``(group, "observation")``."""
+    obs_shape = tuple(env.observation_spec[group, "observation"].shape[len(env.batch_size) + 1 :])
+    n_actions = env.full_action_spec[group, "action"].space.n
+    net = TensorDictModule(
+        model.actor(obs_shape, n_actions), in_keys=[(group, "observation")], out_keys=[(group, "logits")]
+    )
+    return ProbabilisticActor(
+        net,
+        in_keys={"logits": (group, "logits")},
+        out_keys=[(group, "action")],
+        distribution_class=Categorical,
+        return_log_prob=True,
+        log_prob_key=(group, "action_log_prob"),
+    )
+
+
+def make_critic(env, group: str, model: ModelFactory) -> TensorDictModule:
+    """The group's shared value network, writing ``(group, "state_value")``."""
+    obs_shape = tuple(env.observation_spec[group, "observation"].shape[len(env.batch_size) + 1 :])
+    n_agents = len(env.group_map[group])
+    in_keys = [(group, "observation")]
+    state_shape = None
+    if model.uses_state:
+        if "state" not in env.observation_spec.keys():
+            raise ValueError("model.critic_context=state needs env.return_state=true and an env with a state")
+        state_shape = tuple(env.observation_spec["state"].shape[len(env.batch_size) :])
+        in_keys.append("state")
+    net = model.value(obs_shape, n_agents, state_shape)
+    return TensorDictModule(net, in_keys=in_keys, out_keys=[(group, "state_value")])
+
+
+class GroupLearner:
+    """Learns one group's shared actor and critic from collector batches of shape ``[num_envs, T]``."""
+
+    def __init__(self, env, group: str, model: ModelFactory, algo: PPOSettings, *, device="cpu") -> None:
+        self.group, self.algo = group, algo
+        self.n_agents = len(env.group_map[group])
+        algo.check_minibatch(group, self.n_agents)
+        self.centralised = model.critic == "centralised"
+        self.has_mask = (group, "mask") in env.observation_spec.keys(True)
+        self.actor = make_actor(env, group, model).to(device)
+        self.critic = make_critic(env, group, model).to(device)
+        self.loss = RLlibClipPPOLoss(
+            self.actor,
+            self.critic,
+            logits_key=(group, "logits"),
+            kl_coeff=algo.kl_coeff,
+            kl_target=algo.kl_target,
+            clip_epsilon=algo.clip_epsilon,
+            entropy_bonus=algo.entropy_coeff > 0,
+            entropy_coeff=algo.entropy_coeff,
+            critic_coeff=algo.critic_coeff,
+            loss_critic_type=algo.loss_critic_type,
+            clip_value=algo.value_clip,
+            normalize_advantage=False,  # standardised once per group batch in prepare()
+            functional=False,
+        )
+        keys = dict(
+            reward=(group, "reward"),
+            done=(group, "done"),
+            terminated=(group, "terminated"),
+            value=(group, "state_value"),
+            advantage=(group, "advantage"),
+            value_target=(group, "value_target"),
+        )
+        self.loss.set_keys(action=(group, "action"), sample_log_prob=(group, "action_log_prob"), **keys)
+        # Transitions of agents that no longer act (envs where agents die) or that a frozen self-play
+        # snapshot controlled are left out of the loss.
+        self.loss.loss_mask_key = (group, "train_mask")
+        self.gae = GAE(gamma=algo.gamma, lmbda=algo.lmbda, value_network=None, differentiable=False)
+        self.gae.set_keys(**keys)
+        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=algo.lr, fused=True)
+        self.parameters = list(self.loss.parameters())
+
+    # ------------------------------------------------------------------ advantages
+    @torch.no_grad()
+    def values(self, batch: TensorDictBase) -> None:
+        """Write ``state_value`` and ``("next", state_value)`` with one critic pass over the batch.
+
+        The next value of step t is the value of step t+1 unless the world was reset in between; only
+        those steps (and each world's last one) need the critic on ``next``.
+        """
+        key = (self.group, "state_value")
+        value = self.critic(batch.select(*self.critic.in_keys)).get(key)
+        next_value = torch.empty_like(value)
+        next_value[:, :-1] = value[:, 1:]
+        fresh = batch.get(("next", "done")).squeeze(-1).clone()
+        fresh[:, -1] = True
+        next_td = batch.get("next")[fresh].select(*self.critic.in_keys)
+        next_value[fresh] = self.critic(next_td).get(key)
+        batch.set(key, value)
+        batch.set(("next", *key), next_value)
+
+    @torch.no_grad()
+    def prepare(self, batch: TensorDictBase) -> dict[str, float]:
+        """Values, GAE and standardised advantages for the whole batch; returns the critic's fit."""
+        self.values(batch)
+        self.gae(batch)
+        advantage = batch.get((self.group, "advantage"))
+        valid = self.train_mask(batch)
+        batch.set((self.group, "train_mask"), valid)
+        valid = valid.unsqueeze(-1)
+        if self.algo.normalize_advantage:
+            adv = advantage[valid]
+            batch.set((self.group, "advantage"), (advantage - adv.mean()) / (adv.std() + 1e-8))
+        target = batch.get((self.group, "value_target"))[valid]
+        value = batch.get((self.group, "state_value"))[valid]
+        explained = 1 - (target - value).var() / target.var().clamp_min(1e-8)
+        return {"explained_variance": float(explained), "value_target_mean": float(target.mean())}
+
+    def train_mask(self, batch: TensorDictBase) -> torch.Tensor:
+        """``[num_envs, T, n_agents]``: the transitions this group's current policy learns from."""
+        group = batch.get(self.group)
+        valid = torch.ones(group.shape, dtype=torch.bool, device=group.device)
+        if self.has_mask:
+            valid &= group.get("mask")
+        if "frozen" in group.keys():
+            valid &= ~group.get("frozen")
+        return valid
+
+    def training_view(self, batch: TensorDictBase) -> TensorDictBase:
+        """The rows SGD samples from: agent transitions, or env steps for a centralised critic.
+
+        A local critic only needs each agent's own row, so minibatches are of agent transitions as in
+        RLlib (and transitions it does not learn from are dropped). A centralised critic needs the whole group
+        at each step, so its minibatches are of env steps, each carrying all the group's agents.
+        """
+        keys = [k for k in batch.get(self.group).keys(True, True) if k != "next"]
+        group = batch.get(self.group).select(*keys).reshape(-1, self.n_agents)
+        if self.centralised:
+            data = TensorDict({self.group: group}, batch_size=group.shape[:1])
+            if "state" in self.critic.in_keys:
+                data.set("state", batch.get("state").reshape(-1, *batch.get("state").shape[2:]))
+            return data
+        flat = group.reshape(-1)
+        flat = flat[flat.get("train_mask")]
+        return TensorDict({self.group: flat}, batch_size=flat.shape)
+
+    # ------------------------------------------------------------------ update
+    def update(self, batch: TensorDictBase, generator: torch.Generator | None = None) -> dict[str, float]:
+        """Several epochs of minibatch SGD on the prepared batch; the iteration's mean losses and stats."""
+        stats = self.prepare(batch)
+        data = self.training_view(batch)
+        rows = data.shape[0]
+        per_row = self.n_agents if self.centralised else 1
+        size = max(1, self.algo.minibatch_size // per_row)
+        sums: dict[str, float] = {}
+        count = 0
+        last_epoch_kl, last_epoch_steps = 0.0, 0
+        for epoch in range(self.algo.num_epochs):
+            order = torch.randperm(rows, generator=generator, device="cpu").to(data.device)
+            for index in order.split(size):
+                out = self.loss(data[index])
+                loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+                if not torch.isfinite(loss):
+                    parts = ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in out.items())
+                    raise FloatingPointError(
+                        f"non-finite PPO loss ({float(loss.detach())}) for group {self.group!r} "
+                        f"(epoch {epoch}: {parts})"
+                    )
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if self.algo.max_grad_norm:
+                    torch.nn.utils.clip_grad_norm_(self.parameters, self.algo.max_grad_norm)
+                self.optimizer.step()
+                for k in (
+                    "loss_objective",
+                    "loss_critic",
+                    "loss_entropy",
+                    "loss_kl",
+                    "entropy",
+                    "clip_fraction",
+                ):
+                    if k in out.keys():
+                        sums[k] = sums.get(k, 0.0) + float(out.get(k).detach())
+                count += 1
+                if epoch == self.algo.num_epochs - 1:
+                    last_epoch_kl += float(out.get("kl"))
+                    last_epoch_steps += 1
+        stats.update({k: v / count for k, v in sums.items()})
+        mean_kl = last_epoch_kl / max(last_epoch_steps, 1)
+        stats["kl"] = mean_kl
+        if self.algo.kl_coeff > 0:
+            self.loss.update_kl_coeff(mean_kl)
+            stats["kl_coeff"] = float(self.loss.kl_coeff)
+        stats["sgd_steps"] = float(count)
+        return stats
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict:
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "kl_coeff": self.loss.kl_coeff.clone(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.loss.kl_coeff.copy_(state["kl_coeff"])

@@ -1,0 +1,131 @@
+"""The menagerie: a bounded store of one group's past policies (Hernandez et al.'s pi^o).
+
+Each member is a ``Snapshot``: the policy's parameters as a tensordict (``TensorDict.from_module``),
+cloned so that later training never changes them, and its metadata: a run-unique id, the iteration it was
+taken at, the mean reward that admitted it, and ratings where a sampler keeps them.
+
+On disk each snapshot's parameters live in their own folder in tensordict's memmap format, written once
+(to a temporary folder, then renamed); which snapshots are members is part of the trainer's checkpoint
+(``state_dict``), so a resumed run has exactly the menagerie it had at its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+
+
+@dataclass
+class Snapshot:
+    """A frozen past policy and what is known of it."""
+
+    id: int
+    iteration: int
+    reward: float
+    params: TensorDictBase = field(repr=False)
+    ratings: dict[str, float] = field(default_factory=dict)
+
+    def meta(self) -> dict[str, Any]:
+        reward = None if self.reward is None or math.isnan(self.reward) else float(self.reward)
+        return {"id": self.id, "iteration": self.iteration, "reward": reward, "ratings": dict(self.ratings)}
+
+
+class Menagerie:
+    """At most ``capacity`` snapshots of one group's policy, oldest first."""
+
+    def __init__(self, capacity: int, directory: str | os.PathLike | None = None) -> None:
+        if not isinstance(capacity, int) or capacity < 1:
+            raise ValueError(
+                f"selfplay.size (the menagerie's capacity) must be an integer >= 1, got {capacity!r}"
+            )
+        self.capacity = capacity
+        self.directory = Path(directory) if directory is not None else None
+        self.members: list[Snapshot] = []
+        self.next_id = 0
+
+    # ------------------------------------------------------------------ content
+    def __len__(self) -> int:
+        return len(self.members)
+
+    def __iter__(self):
+        return iter(self.members)
+
+    @property
+    def full(self) -> bool:
+        return len(self.members) >= self.capacity
+
+    def get(self, snapshot_id: int) -> Snapshot:
+        for member in self.members:
+            if member.id == snapshot_id:
+                return member
+        raise KeyError(f"no snapshot {snapshot_id} in the menagerie; members: {[m.id for m in self.members]}")
+
+    def snapshot(self, module: nn.Module, iteration: int, reward: float) -> Snapshot:
+        """A new snapshot of ``module``'s current parameters (a detached clone, not yet a member)."""
+        params = TensorDict.from_module(module).detach().clone().lock_()
+        snap = Snapshot(id=self.next_id, iteration=iteration, reward=reward, params=params)
+        self.next_id += 1
+        return snap
+
+    def add(self, snapshot: Snapshot) -> None:
+        if self.full:
+            raise RuntimeError(f"the menagerie is full ({self.capacity}); a gate must evict first")
+        self.members.append(snapshot)
+        if self.directory is not None:
+            self._write(snapshot)
+
+    def remove(self, snapshot: Snapshot) -> None:
+        self.members.remove(snapshot)
+
+    def summary(self) -> list[dict[str, Any]]:
+        return [{"id": m.id, "reward": m.meta()["reward"]} for m in self.members]
+
+    # ------------------------------------------------------------------ persistence
+    def _folder(self, snapshot_id: int) -> Path:
+        return self.directory / f"snapshot_{snapshot_id:06d}"
+
+    def _write(self, snapshot: Snapshot) -> None:
+        final = self._folder(snapshot.id)
+        if final.exists():
+            return
+        tmp = final.with_name(final.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        snapshot.params.memmap(tmp)
+        os.replace(tmp, final)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "capacity": self.capacity,
+            "next_id": self.next_id,
+            "members": [m.meta() for m in self.members],
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore the members a checkpoint lists, reading their parameters from the snapshot folders."""
+        if self.directory is None:
+            raise RuntimeError("this menagerie has no directory to load snapshots from")
+        self.capacity, self.next_id = int(state["capacity"]), int(state["next_id"])
+        self.members = []
+        for meta in state["members"]:
+            params = TensorDict.load_memmap(self._folder(meta["id"])).clone().lock_()
+            reward = math.nan if meta["reward"] is None else float(meta["reward"])
+            self.members.append(
+                Snapshot(meta["id"], meta["iteration"], reward, params, dict(meta["ratings"]))
+            )
+
+    def collect_garbage(self, keep: set[int] | None = None) -> None:
+        """Delete snapshot folders that neither the members nor ``keep`` (a checkpoint's) refer to."""
+        if self.directory is None or not self.directory.exists():
+            return
+        wanted = {m.id for m in self.members} | (keep or set())
+        for folder in self.directory.glob("snapshot_*"):
+            name = folder.name.removesuffix(".tmp")
+            if folder.name.endswith(".tmp") or int(name.split("_")[1]) not in wanted:
+                shutil.rmtree(folder, ignore_errors=True)

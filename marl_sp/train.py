@@ -1,0 +1,215 @@
+"""``python -m marl_sp.train [overrides]``: PPO with parameter sharing per group, as a Hydra app.
+
+One iteration: collect ``algo.frames_per_batch`` env steps from ``num_envs`` worlds with every group's
+current shared policy, record the episodes that ended, and let each training group take its PPO update.
+Metrics go to ``metrics.csv`` (and wandb), checkpoints to ``checkpoints/last.pt`` in the run dir.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from tqdm import tqdm
+
+from marl_sp.checkpoint import LAST, atomic_save, rng_state, safe_load, set_rng_state
+from marl_sp.config import build, check_config, resolve_train_groups
+from marl_sp.envs.stats import EpisodeStats, mean_records
+from marl_sp.loggers import CSVLogger
+from marl_sp.ppo import GroupLearner
+from marl_sp.selfplay.selfplay import make_selfplay
+
+#: What a resumed run may change of its saved configuration: how long and how it runs, not what it is.
+RESUMABLE = ("total_env_steps", "checkpoint_every", "progress", "device", "torch_threads", "logger")
+
+
+def train(cfg: DictConfig, run_dir: str | Path, resume_overrides: list[str] | None = None) -> dict:
+    """Train per ``cfg`` in ``run_dir``; the last metrics row.
+
+    If ``run_dir`` holds a checkpoint, the run resumes from it with its own saved configuration, changed
+    only by ``resume_overrides`` (``key=value`` strings for the ``RESUMABLE`` keys, e.g. a larger budget).
+    """
+    run_dir = Path(run_dir)
+    checkpoint = run_dir / "checkpoints" / LAST
+    saved = safe_load(checkpoint) if checkpoint.exists() else None
+    if saved is not None:
+        cfg = OmegaConf.create(saved["config"])
+        for override in resume_overrides or []:
+            key = override.split("=", 1)[0].lstrip("+")
+            if key.split(".")[0] not in RESUMABLE:
+                raise ValueError(
+                    f"a resumed run keeps its configuration; {key!r} cannot change (can: {RESUMABLE})"
+                )
+            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([override.lstrip("+")]))
+    check_config(cfg)
+    if cfg.torch_threads:
+        torch.set_num_threads(int(cfg.torch_threads))
+    torch.manual_seed(cfg.seed)
+
+    algo = build(cfg.algo)
+    model = build(cfg.model)
+    # The engine's RNG cannot be saved: a resumed run reseeds its worlds from the iteration it resumes at.
+    start = saved["iteration"] if saved else 0
+    env_seed = cfg.seed + 7919 * start
+    env = build(cfg.env, num_envs=algo.num_envs, seed=env_seed, return_state=model.uses_state)
+    train_groups = resolve_train_groups(cfg, env)
+    learners = {g: GroupLearner(env, g, model, algo, device=cfg.device) for g in env.group_map}
+    actors = {g: learner.actor for g, learner in learners.items()}
+    selfplay = make_selfplay(
+        cfg.selfplay,
+        env,
+        actors,
+        num_envs=algo.num_envs,
+        episode_length=env.max_cycles,
+        run_dir=run_dir,
+        seed=cfg.seed,
+    )
+    policy = TensorDictSequential(*actors.values())
+    stats = EpisodeStats.for_env(env, cfg.env.name, cfg.env.get("tag_penalty", -0.2))
+    recent = deque(maxlen=max(algo.num_envs, 1))  # episodes behind each row's means, as RLlib smooths
+    csv_log = CSVLogger(run_dir / "metrics.csv")
+    counters = {"iteration": 0, "env_steps": 0, "agent_steps": 0, "wall_s": 0.0}
+    if saved is not None:
+        for group, state in saved["learners"].items():
+            learners[group].load_state_dict(state)
+        counters.update(saved["counters"])
+        recent.extend(saved["recent_episodes"])
+        set_rng_state(saved["rng"])
+        csv_log.truncate_after(counters["iteration"])
+        for group, sp in selfplay.items():
+            sp.truncate_log_after(counters["iteration"])
+            sp.load_state_dict(saved["selfplay"][group])
+    else:
+        for sp in selfplay.values():
+            sp.start(iteration=0)
+    loggers = [csv_log] + _extra_loggers(cfg, run_dir, saved)
+
+    n_agents = sum(len(agents) for agents in env.group_map.values())
+    iterations = math.ceil(cfg.total_env_steps / algo.frames_per_batch)
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=algo.frames_per_batch,
+        total_frames=-1,
+        device=cfg.device,
+        auto_register_policy_transforms=False,
+    )
+    generator = torch.Generator().manual_seed(cfg.seed + start)
+    bar = tqdm(total=iterations, initial=counters["iteration"], desc="train", disable=not cfg.progress)
+    row: dict = {}
+    batches = iter(collector)
+    try:
+        while counters["iteration"] < iterations:
+            t0 = time.perf_counter()
+            batch = next(batches)
+            t1 = time.perf_counter()
+            recent.extend(stats.update(batch))
+            played = {g: sp.after_collection(counters["iteration"] + 1, batch) for g, sp in selfplay.items()}
+            learned = {g: learners[g].update(batch, generator) for g in train_groups}
+            t2 = time.perf_counter()
+
+            counters["iteration"] += 1
+            for sp in selfplay.values():
+                sp.resample(counters["iteration"])
+            collector.update_policy_weights_()
+            counters["env_steps"] += algo.frames_per_batch
+            counters["agent_steps"] += algo.frames_per_batch * n_agents
+            counters["wall_s"] += t2 - t0
+            row = {
+                **counters,
+                **mean_records(list(recent)),
+                **{f"{g}/{k}": v for g, group_stats in learned.items() for k, v in group_stats.items()},
+                **{
+                    f"{g}/{k}": v
+                    for g, sp in selfplay.items()
+                    for k, v in {**played[g], **sp.metrics()}.items()
+                },
+                "env_steps_per_s": algo.frames_per_batch / (t2 - t0),
+                "agent_steps_per_s": algo.frames_per_batch * n_agents / (t2 - t0),
+                "collect_s": t1 - t0,
+                "train_s": t2 - t1,
+            }
+            for logger in loggers:
+                logger.log(row)
+            done = counters["iteration"] == iterations
+            if done or counters["iteration"] % cfg.checkpoint_every == 0:
+                save_checkpoint(checkpoint, cfg, counters, learners, selfplay, recent, loggers)
+            bar.set_postfix(_progress(row), refresh=False)
+            bar.update(1)
+    finally:
+        bar.close()
+        collector.shutdown()
+        for logger in loggers:
+            logger.close()
+    return row
+
+
+def save_checkpoint(path: Path, cfg, counters, learners, selfplay, recent, loggers) -> None:
+    """Everything a resumed run needs, as plain data (loads with ``weights_only=True``).
+
+    Snapshot parameters live in the menagerie's folders; the checkpoint lists the members, and only
+    once it is safely written are folders no checkpoint refers to any more deleted.
+    """
+    wandb_id = next((lg.id for lg in loggers if hasattr(lg, "id")), None)
+    atomic_save(
+        {
+            "config": OmegaConf.to_container(cfg, resolve=True),
+            "iteration": counters["iteration"],
+            "counters": dict(counters),
+            "learners": {g: learner.state_dict() for g, learner in learners.items()},
+            "selfplay": {g: sp.state_dict() for g, sp in selfplay.items()},
+            "recent_episodes": list(recent),
+            "rng": rng_state(),
+            "wandb_id": wandb_id,
+        },
+        path,
+    )
+    for sp in selfplay.values():
+        sp.menagerie.collect_garbage()
+
+
+def _extra_loggers(cfg: DictConfig, run_dir: Path, saved: dict | None) -> list:
+    if cfg.logger.get("_target_") is None:
+        return []
+    config = OmegaConf.to_container(cfg, resolve=True)
+    resume_id = saved.get("wandb_id") if saved else None
+    return [build(cfg.logger, run_dir=str(run_dir), config=config, resume_id=resume_id)]
+
+
+def _progress(row: dict) -> dict:
+    shown = {"steps/s": f"{row['env_steps_per_s']:,.0f}"}
+    if "episode_reward_mean" in row:
+        shown["reward"] = f"{row['episode_reward_mean']:.1f}"
+    for key in ("predator/hits", "predator/hit_rate"):
+        if key in row:
+            shown[key.split("/")[1]] = f"{row[key]:.2f}" if "rate" in key else f"{row[key]:.0f}"
+    return shown
+
+
+@hydra.main(version_base=None, config_path="../conf", config_name="config")
+def main(cfg: DictConfig) -> None:
+    run_dir = Path(cfg.resume) if cfg.resume else Path(HydraConfig.get().runtime.output_dir)
+    overrides = None
+    if cfg.resume:
+        if not (run_dir / "checkpoints" / LAST).exists():
+            raise FileNotFoundError(
+                f"resume={cfg.resume!r}: no checkpoint at {run_dir / 'checkpoints' / LAST}"
+            )
+        overrides = [o for o in HydraConfig.get().overrides.task if not o.startswith(("resume=", "hydra."))]
+    row = train(cfg, run_dir, resume_overrides=overrides)
+    print(f"\nmetrics:    {run_dir / 'metrics.csv'}\ncheckpoint: {run_dir / 'checkpoints' / LAST}")
+    if row:
+        keys = ["iteration", "env_steps", "episode_reward_mean", "predator/hits", "predator/hit_rate"]
+        print("last iteration: " + ", ".join(f"{k}={row[k]:.4g}" for k in keys if k in row))
+
+
+if __name__ == "__main__":
+    main()

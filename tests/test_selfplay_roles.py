@@ -1,0 +1,172 @@
+"""Each role of a sampled snapshot does what it promises, inside real collection and training."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import TINY
+from tensordict import TensorDict
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+
+from marl_sp.envs import make_env
+from marl_sp.models import MLP
+from marl_sp.ppo import GroupLearner, PPOSettings
+from marl_sp.selfplay import MaxRewardGate, Role, SelfPlay, SelfPlayActor, UniformSampler
+from marl_sp.train import train
+
+NUM_ENVS, T = 4, 50
+
+
+def setup(role: Role, tmp_path):
+    torch.manual_seed(0)
+    env = make_env("adversarial_pursuit", num_envs=NUM_ENVS, map_size=20, max_cycles=100)
+    algo = PPOSettings(frames_per_batch=NUM_ENVS * T, rollout_fragment=T, minibatch_size=64, num_epochs=1)
+    learners = {g: GroupLearner(env, g, MLP(hidden=[32]), algo) for g in env.group_map}
+    actor = SelfPlayActor("predator", learners["predator"].actor)
+    sp = SelfPlay(
+        "predator",
+        actor,
+        size=4,
+        gate=MaxRewardGate(),
+        sampler=UniformSampler(),
+        role=role,
+        num_envs=NUM_ENVS,
+        n_agents=5,
+        episode_length=100,
+        directory=tmp_path / "m",
+        log_path=tmp_path / "m.jsonl",
+    )
+    policy = TensorDictSequential(actor, learners["prey"].actor)
+    collector = Collector(
+        env, policy, frames_per_batch=NUM_ENVS * T, total_frames=-1, auto_register_policy_transforms=False
+    )
+    return env, learners, actor, sp, iter(collector)
+
+
+def set_policy_to_one_action(actor_module, action: int):
+    """Make a policy (practically) always choose ``action``: zero weights, a large bias on it."""
+    params = TensorDict.from_module(actor_module).data
+    for value in params.values(True, True):
+        value.zero_()
+    last_bias = sorted(k for k in params.keys(True, True) if k[-1] == "bias")[-1]
+    params[last_bias][action] = 50.0
+
+
+def test_teammates_snapshot_plays_frozen_and_only_current_agents_train(tmp_path):
+    env, learners, actor, sp, batches = setup(Role("teammates", frozen_share=0.4), tmp_path)
+    sp.start(iteration=0)  # the menagerie holds the initial policy, sampled for the teammates
+    set_policy_to_one_action(actor.frozen_actor, 2)  # frozen agents stay
+    set_policy_to_one_action(actor.current, 0)  # current agents move up
+    snapshot_before = actor.frozen_actor.state_dict()
+    batch = next(batches)
+    frozen = batch["predator", "frozen"]
+    assert frozen.shape == (NUM_ENVS, T, 5)
+    assert (frozen.sum(-1) == 2).all(), "round(0.4 x 5) = 2 agents of every world are frozen"
+    actions = batch["predator", "action"]
+    assert (actions[frozen] == 2).all() and (actions[~frozen] == 0).all()
+
+    learner = learners["predator"]
+    learner.prepare(batch)
+    data = learner.training_view(batch)
+    assert data.shape[0] == int((~frozen).sum()), "only the current policy's transitions are trained on"
+    assert (data["predator", "action"] == 0).all()
+    learner.update(batch)
+    for key, value in actor.frozen_actor.state_dict().items():
+        assert torch.equal(value, snapshot_before[key]), "training must never change the snapshot"
+    member = sp.menagerie.members[0]
+    assert not any(p.requires_grad for p in member.params.values(True, True))
+
+
+def test_snapshot_parameters_stay_bit_identical_while_training_goes_on(tmp_path):
+    env, learners, actor, sp, batches = setup(Role("teammates", frozen_share=0.4), tmp_path)
+    sp.start(iteration=0)
+    first_seen = {}
+    for iteration in range(1, 5):
+        for member in sp.menagerie:
+            first_seen.setdefault(member.id, member.params.clone())
+        batch = next(batches)
+        sp.after_collection(iteration, batch)
+        learners["predator"].update(batch)
+        sp.resample(iteration)
+    assert len(first_seen) >= 3
+    for member in sp.menagerie:
+        if member.id in first_seen:
+            assert (member.params == first_seen[member.id]).all(), f"snapshot {member.id} changed"
+    current = TensorDict.from_module(actor.current).data
+    assert not (current == sp.menagerie.members[0].params).all(), "while the current policy moved on"
+
+
+def test_restart_starts_the_iteration_from_exactly_the_sampled_snapshot(tmp_path):
+    env, learners, actor, sp, batches = setup(Role("restart", frozen_share=0.0, resample_every=2), tmp_path)
+    sp.start(iteration=0)
+    for iteration in (1, 2):
+        batch = next(batches)
+        sp.after_collection(iteration, batch)
+        learners["predator"].update(batch)
+        sp.resample(iteration)
+    assert sp.sampled is not None
+    current = TensorDict.from_module(actor.current).data
+    assert (current == sp.sampled.params).all(), "the current policy restarts from the snapshot itself"
+    assert sp.actor.frozen is None, "under restart nobody plays frozen"
+    size = len(sp.menagerie)
+    sp.after_collection(3, next(batches))
+    assert len(sp.menagerie) == size, "a policy that is exactly a member is not gated again"
+
+
+def test_opponents_train_the_group_only_on_the_worlds_it_played(tmp_path):
+    env, learners, actor, sp, batches = setup(Role("opponents", frozen_share=0.5), tmp_path)
+    sp.start(iteration=0)
+    batch = next(batches)
+    frozen = batch["predator", "frozen"]  # [worlds, T, agents]
+    per_world = frozen.all(-1).all(-1)
+    assert int(per_world.sum()) == 2 and not frozen[~per_world].any(), "whole worlds play the snapshot"
+    learner = learners["predator"]
+    learner.prepare(batch)
+    data = learner.training_view(batch)
+    assert data.shape[0] == 2 * T * 5
+    played = batch["predator", "observation"][~per_world].reshape(-1, 10, 10, 5)
+    assert torch.equal(data["predator", "observation"], played)
+    # the prey learn from every world, the snapshot's included
+    learners["prey"].prepare(batch)
+    assert learners["prey"].training_view(batch).shape[0] == NUM_ENVS * T * 10
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["selfplay=naive", "selfplay.size=0"], "selfplay.size"),
+        (["selfplay=max_reward", "selfplay.groups=[wolf]"], "wolf"),
+        (["selfplay=naive", "selfplay/role=restart", "selfplay.role.resample_every=1"], "resample_every"),
+    ],
+)
+def test_bad_selfplay_config_fails_at_start_up(make_cfg, tmp_path, overrides, message):
+    with pytest.raises(ValueError, match=message):
+        train(make_cfg(*TINY, *overrides), tmp_path)
+
+
+@pytest.mark.parametrize("group, choice", [("gate", "best_ever"), ("sampler", "softmax")])
+def test_unknown_gate_or_sampler_names_the_choices(make_cfg, group, choice):
+    from hydra.errors import MissingConfigException
+
+    with pytest.raises(MissingConfigException) as err:
+        make_cfg("selfplay=naive", f"selfplay/{group}={choice}")
+    assert choice in str(err.value)
+    assert ("max_reward" if group == "gate" else "uniform") in str(err.value)
+
+
+@pytest.mark.parametrize("scheme", ["naive", "max_reward"])
+def test_schemes_train_end_to_end_and_log_every_decision(make_cfg, tmp_path, scheme):
+    import csv
+    import json
+
+    train(make_cfg(*TINY, f"selfplay={scheme}", "selfplay.size=2"), tmp_path)
+    events = [json.loads(line) for line in (tmp_path / "menagerie.jsonl").read_text().splitlines()]
+    assert {e["event"] for e in events} >= {"admit", "sample"}
+    assert all(len(e["members"]) <= 2 for e in events)
+    rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
+    assert {"predator/menagerie_size", "predator/sampled_id", "predator/menagerie_reward_mean"} <= set(
+        rows[-1]
+    )
+    if scheme == "naive":  # fifo: one admission per iteration
+        assert sum(e["event"] == "admit" for e in events) == 1 + len(rows)

@@ -1,0 +1,266 @@
+"""The trainer: learning for real, faithful GAE, checkpoints that survive SIGKILL, clear start-up errors."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import TINY
+from hydra.utils import instantiate
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.objectives.value import GAE
+
+from marl_sp.checkpoint import safe_load
+from marl_sp.envs import make_env
+from marl_sp.envs.stats import mean_records
+from marl_sp.evaluate import load_policies, play
+from marl_sp.models import MLP
+from marl_sp.ppo import GroupLearner, PPOSettings, RLlibClipPPOLoss
+from marl_sp.scripted import UniformRandomPolicy
+from marl_sp.train import train
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def read_rows(run_dir: Path) -> list[dict]:
+    with (run_dir / "metrics.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_predators_learn_to_hunt_on_map_20(make_cfg, tmp_path):
+    # 80,000 env steps of ppo_fast, then seeded evaluation episodes of the final policies.
+    cfg = make_cfg(
+        "env.map_size=20",
+        "total_env_steps=80000",
+        "algo.minibatch_size=2048",
+        "checkpoint_every=100",
+        "progress=false",
+    )
+    train(cfg, tmp_path)
+    env = make_env("adversarial_pursuit", num_envs=4, seed=123, map_size=20)
+    trained = load_policies(tmp_path, env)
+    hunt = mean_records(play(env, trained, "adversarial_pursuit"))
+    random_predators = {**trained, "predator": UniformRandomPolicy("predator", 13)}
+    env.set_seed(123)
+    baseline = mean_records(play(env, random_predators, "adversarial_pursuit"))
+    print(f"trained: {hunt}\nrandom predators: {baseline}")
+    assert hunt["predator/hit_rate"] >= 0.15, "predators must land at least 15% of their attacks"
+    assert hunt["predator/hits"] > baseline["predator/hits"], "and hit more than random predators"
+    assert hunt["predator/hits"] > 46, "the reference random play scores about 46 hits per episode"
+
+
+def test_value_trick_matches_torchrl_gae_with_the_critic():
+    # GroupLearner evaluates the critic once per step (plus the steps after a reset); TorchRL's GAE
+    # with the value network evaluates it on obs and next obs. Both must give the same advantages.
+    torch.manual_seed(0)
+    algo = PPOSettings(frames_per_batch=300, rollout_fragment=100, minibatch_size=64)
+    env = make_env("adversarial_pursuit", num_envs=3, map_size=20, max_cycles=40)
+    learners = {g: GroupLearner(env, g, MLP(hidden=[32, 32]), algo) for g in env.group_map}
+    policy = TensorDictSequential(*[lr.actor for lr in learners.values()])
+    collector = Collector(
+        env, policy, frames_per_batch=300, total_frames=300, auto_register_policy_transforms=False
+    )
+    batch = next(iter(collector))
+    reference = batch.clone()
+    learners["prey"].values(batch)
+    learners["prey"].gae(batch)
+    gae = GAE(gamma=0.99, lmbda=0.95, value_network=learners["prey"].critic, differentiable=False)
+    gae.set_keys(
+        **{
+            k: ("prey", v)
+            for k, v in [
+                ("reward", "reward"),
+                ("done", "done"),
+                ("terminated", "terminated"),
+                ("value", "state_value"),
+                ("advantage", "advantage"),
+                ("value_target", "value_target"),
+            ]
+        }
+    )
+    with torch.no_grad():
+        gae(reference)
+    assert batch["next", "done"].any(), "the batch must cross episode ends"
+    torch.testing.assert_close(batch["prey", "advantage"], reference["prey", "advantage"])
+    torch.testing.assert_close(batch["prey", "value_target"], reference["prey", "value_target"])
+
+
+def test_rllib_kl_coefficient_adapts_like_rllib():
+    env = make_env("adversarial_pursuit", map_size=20)
+    learner = GroupLearner(env, "predator", MLP(hidden=[8]), PPOSettings(kl_coeff=0.2, minibatch_size=8))
+    loss: RLlibClipPPOLoss = learner.loss
+    loss.update_kl_coeff(0.03)  # > 2 x 0.01
+    assert float(loss.kl_coeff) == pytest.approx(0.3)
+    loss.update_kl_coeff(0.004)  # < 0.5 x 0.01
+    assert float(loss.kl_coeff) == pytest.approx(0.15)
+    loss.update_kl_coeff(0.01)
+    assert float(loss.kl_coeff) == pytest.approx(0.15)
+
+
+def test_ppo_rllib_preset_is_the_papers_table_1(make_cfg):
+    algo = instantiate(make_cfg("algo=ppo_rllib").algo, _convert_="object")
+    assert (algo.frames_per_batch, algo.rollout_fragment, algo.minibatch_size, algo.num_epochs) == (
+        4000,
+        200,
+        128,
+        30,
+    )
+    assert (algo.lmbda, algo.gamma, algo.clip_epsilon, algo.value_clip, algo.entropy_coeff) == (
+        1.0,
+        0.99,
+        0.3,
+        10.0,
+        0.0,
+    )
+    assert (algo.lr, algo.kl_coeff, algo.kl_target, algo.max_grad_norm) == (5e-5, 0.2, 0.01, None)
+    assert algo.normalize_advantage
+
+
+def test_a_run_writes_metrics_and_a_checkpoint(make_cfg, tmp_path):
+    row = train(make_cfg(*TINY), tmp_path)
+    rows = read_rows(tmp_path)
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4, 5]
+    assert int(rows[-1]["env_steps"]) == 1000 and int(rows[-1]["agent_steps"]) == 1000 * 15
+    for key in (
+        "episode_reward_mean",
+        "predator/reward_per_agent",
+        "prey/team_return",
+        "predator/attacks",
+        "predator/hits",
+        "predator/loss_objective",
+        "prey/entropy",
+        "predator/kl",
+        "predator/explained_variance",
+        "agent_steps_per_s",
+    ):
+        assert key in row, key
+    saved = safe_load(tmp_path / "checkpoints" / "last.pt")
+    assert saved["iteration"] == 5 and set(saved["learners"]) == {"predator", "prey"}
+
+
+def test_only_train_groups_learn(make_cfg, tmp_path):
+    train(make_cfg(*TINY, "total_env_steps=400", "train_groups=[predator]"), tmp_path)
+    saved = safe_load(tmp_path / "checkpoints" / "last.pt")
+    env = make_env("adversarial_pursuit", map_size=20)
+    torch.manual_seed(0)  # the run's initial weights: same seed, same construction order
+    learners = {
+        g: GroupLearner(env, g, MLP(hidden=[64, 64]), PPOSettings(minibatch_size=8)) for g in env.group_map
+    }
+    fresh = learners["prey"].actor.state_dict()
+    for key, value in saved["learners"]["prey"]["actor"].items():
+        assert torch.equal(value, fresh[key]), f"prey parameter {key} changed though prey do not learn"
+    assert any(
+        not torch.equal(v, learners["predator"].actor.state_dict()[k])
+        for k, v in saved["learners"]["predator"]["actor"].items()
+    )
+
+
+def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "WANDB_MODE": "offline", "PYTHONUNBUFFERED": "1"}
+    return subprocess.run(
+        [sys.executable, "-m", "marl_sp.train", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
+
+
+def test_resume_after_sigkill_loses_and_repeats_no_iteration(tmp_path):
+    run_dir = tmp_path / "run"
+    args = [
+        *TINY,
+        "total_env_steps=2400",
+        "selfplay=max_reward",
+        "selfplay.size=3",
+        f"hydra.run.dir={run_dir}",
+    ]
+    env = {**os.environ, "WANDB_MODE": "offline"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "marl_sp.train", *args],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    checkpoint = run_dir / "checkpoints" / "last.pt"
+    deadline = time.time() + 240
+    killed_at = None
+    while time.time() < deadline and proc.poll() is None:
+        if checkpoint.exists() and (run_dir / "metrics.csv").exists():
+            rows = read_rows(run_dir)
+            if len(rows) >= 5 and len(rows) % 2 == 1:  # a row past the last checkpoint (every 2)
+                os.kill(proc.pid, signal.SIGKILL)
+                killed_at = len(rows)
+                break
+        time.sleep(0.05)
+    proc.wait(timeout=30)
+    assert killed_at is not None, (
+        f"the run ended or stalled before it could be killed: {proc.stderr.read()[-2000:]}"
+    )
+    saved = safe_load(checkpoint)
+    assert saved["iteration"] < 12
+    members = saved["selfplay"]["predator"]["menagerie"]["members"]
+
+    result = run_cli(f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'resume_logs'}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    rows = read_rows(run_dir)
+    assert [int(r["iteration"]) for r in rows] == list(range(1, 13)), "every iteration exactly once"
+    assert int(rows[-1]["env_steps"]) == 2400
+    assert safe_load(checkpoint)["iteration"] == 12
+    # the resumed run started from the checkpoint's menagerie: its log agrees with it at that point
+    import json
+
+    events = [json.loads(line) for line in (run_dir / "menagerie.jsonl").read_text().splitlines()]
+    at_checkpoint = [e for e in events if e["iteration"] <= saved["iteration"] and e["event"] != "sample"]
+    assert [m["id"] for m in at_checkpoint[-1]["members"]] == [m["id"] for m in members]
+    decisions = [(e["iteration"], e["event"], e["id"]) for e in events]
+    assert len(decisions) == len(set(decisions)), "no gate decision is logged twice"
+
+
+def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(make_cfg, tmp_path, monkeypatch):
+    train(make_cfg(*TINY, "total_env_steps=400"), tmp_path)
+    checkpoint = tmp_path / "checkpoints" / "last.pt"
+    good = checkpoint.read_bytes()
+    original = RLlibClipPPOLoss.forward
+
+    def poisoned(self, td):
+        out = original(self, td)
+        out.set("loss_objective", out.get("loss_objective") * float("nan"))
+        return out
+
+    monkeypatch.setattr(RLlibClipPPOLoss, "forward", poisoned)
+    with pytest.raises(FloatingPointError, match="non-finite PPO loss"):
+        train(make_cfg(*TINY), tmp_path, resume_overrides=["total_env_steps=800"])
+    assert checkpoint.read_bytes() == good
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["algo.frames_per_batch=-200"], "frames_per_batch"),
+        (["algo.minibatch_size=100000"], "minibatch_size"),
+        (["train_groups=[wolf]"], "wolf"),
+        (["algo.rollout_fragment=30"], "rollout_fragment"),
+        (["total_env_steps=0"], "total_env_steps"),
+    ],
+)
+def test_bad_overrides_fail_at_start_up_naming_the_value(make_cfg, tmp_path, overrides, message):
+    with pytest.raises(ValueError, match=message):
+        train(make_cfg(*TINY, *overrides), tmp_path)
+    assert not (tmp_path / "metrics.csv").exists()
+
+
+def test_unknown_config_group_choice_lists_the_choices():
+    result = run_cli("algo=ppo_turbo", "hydra.run.dir=/tmp/marl_sp_never")
+    assert result.returncode != 0
+    assert "ppo_turbo" in result.stderr and "ppo_fast" in result.stderr and "ppo_rllib" in result.stderr
