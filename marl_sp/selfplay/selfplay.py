@@ -64,14 +64,15 @@ class Role:
 class SelfPlayActor(TensorDictModuleBase):
     """A group's actor in collection: the current policy, and a frozen snapshot where ``frozen`` says.
 
-    Each policy runs only on its own agents (one actor's worth of compute). The ``(group, "frozen")``
-    flag goes into the batch so the learner can leave the snapshot's transitions out.
+    Each network runs only on its own agents (one actor's worth of compute); their logits go through
+    the current actor's own TorchRL sampling module, so exploration settings apply as usual. The
+    ``(group, "frozen")`` flag goes into the batch so the learner can leave the snapshot's transitions out.
     """
 
     def __init__(self, group: str, current: TensorDictModuleBase) -> None:
         super().__init__()
         self.group = group
-        self.current = current
+        self.current = current  # a ProbabilisticActor: [logits network, sampling module]
         self.frozen_actor = copy.deepcopy(current).requires_grad_(False)
         self.in_keys = list(current.in_keys)
         self.out_keys = list(current.out_keys) + [(group, "frozen")]
@@ -83,26 +84,23 @@ class SelfPlayActor(TensorDictModuleBase):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         g = self.group
         obs = td.get((g, "observation"))
-        frozen = self.frozen if self.frozen is not None else torch.zeros(obs.shape[:-3], dtype=torch.bool)
-        frozen = frozen.to(obs.device)
-        if not frozen.any():
+        agents = obs.shape[:-3]
+        if self.frozen is None or not self.frozen.any():
             td = self.current(td)
-        else:
-            out = {}
-            for who, actor in ((~frozen, self.current), (frozen, self.frozen_actor)):
-                if who.any():
-                    sub = TensorDict({g: {"observation": obs[who]}}, batch_size=[int(who.sum())])
-                    out[actor is self.frozen_actor] = (who, actor(sub).get(g))
-            template = next(iter(out.values()))[1]
-            for key in template.keys():
-                if key == "observation":
-                    continue
-                value = template.get(key)
-                full = torch.empty(*frozen.shape, *value.shape[1:], dtype=value.dtype, device=value.device)
-                for who, result in out.values():
-                    full[who] = result.get(key)
-                td.set((g, key), full)
-        td.set((g, "frozen"), frozen)
+            td.set((g, "frozen"), torch.zeros(agents, dtype=torch.bool, device=obs.device))
+            return td
+        frozen = self.frozen.to(obs.device).expand(agents)
+        flat_obs, flat_frozen = obs.reshape(-1, *obs.shape[-3:]), frozen.reshape(-1)
+        mine, theirs = (~flat_frozen).nonzero().squeeze(1), flat_frozen.nonzero().squeeze(1)
+        current_net, frozen_net = self.current.module[0].module, self.frozen_actor.module[0].module
+        with torch.no_grad():
+            frozen_logits = frozen_net(flat_obs[theirs])
+        own_logits = current_net(flat_obs[mine])
+        logits = torch.empty(flat_obs.shape[0], own_logits.shape[-1], dtype=own_logits.dtype, device=obs.device)
+        logits[mine], logits[theirs] = own_logits, frozen_logits
+        td.set((g, "logits"), logits.reshape(*agents, -1))
+        td = self.current.module[1](td)  # sample actions and their log-probabilities from the logits
+        td.set((g, "frozen"), frozen.clone())
         return td
 
 
