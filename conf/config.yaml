@@ -16,6 +16,8 @@ resume: null                # a run dir: continue its last checkpoint there
 checkpoint_every: 5         # iterations between checkpoints (and one at the end)
 progress: true              # the progress bar
 torch_threads: null         # torch intra-op threads (null: torch's default)
+collector:
+  num_workers: 1            # processes stepping the worlds (TorchRL's MultiSyncCollector when > 1)
 
 hydra:
   run:
@@ -27,4 +29,4 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [progress, logger, logger.mode]
+        exclude_keys: [experiment, progress, logger, logger.mode, hydra/launcher, hydra.launcher.n_jobs, torch_threads]

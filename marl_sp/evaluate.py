@@ -1,22 +1,36 @@
-"""Play policies against each other without learning, over seeded episodes.
+"""``python -m marl_sp.evaluate RUN_OR_SWEEP_DIR ... [--episodes N] [--out DIR] [--gif RUN_DIR]``
 
-``play`` is the building block: it runs whole episodes of an env with one policy module per group
-(a trained actor, a snapshot, or a scripted reference) and returns the per-episode statistics.
+Cross-play without learning: every run's predators against every run's prey, and against fixed
+references (uniform random play, and a scripted greedy predator that tags whatever prey is in reach),
+over the same seeded episodes for every pair. Writes a matrix of hits per episode and of the predators'
+team return (mean and 95% confidence interval), OpenSkill ratings of the predator and prey policies, a
+heatmap, and optionally an episode rendered to GIF. Reward curves say how a run did against its own
+opponents; this says which policy is better against everyone's.
 """
 
 from __future__ import annotations
 
+import argparse
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
 import torch
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
 from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from marl_sp.checkpoint import LAST, safe_load
 from marl_sp.envs.stats import EpisodeStats
+from marl_sp.ppo import make_actor
+from marl_sp.scripted import GreedyPredator, UniformRandomPolicy
 
 
 @torch.no_grad()
-def play(
-    env, policies: dict, name: str, episodes_per_world: int = 1, tag_penalty: float = -0.2
-) -> list[dict]:
+def play(env, policies: dict, name: str, episodes_per_world: int = 1, tag_penalty: float = -0.2) -> list[dict]:
     """Episode records of ``policies`` (group -> module writing ``(group, "action")``) in ``env``.
 
     Actions are sampled from the policies (``ExplorationType.RANDOM``), as in training. Each world
@@ -27,24 +41,46 @@ def play(
         raise ValueError(f"no policy for group(s) {missing}; groups: {list(env.group_map)}")
     policy = TensorDictSequential(*[policies[g] for g in env.group_map])
     stats = EpisodeStats.for_env(env, name, tag_penalty)
-    steps = env.max_cycles * episodes_per_world if hasattr(env, "max_cycles") else None
-    if steps is None:
-        raise ValueError("play() needs an env with a fixed episode length (max_cycles)")
     with set_exploration_type(ExplorationType.RANDOM):
-        rollout = env.rollout(steps, policy, break_when_any_done=False)
+        rollout = env.rollout(env.max_cycles * episodes_per_world, policy, break_when_any_done=False)
     return stats.update(rollout)
 
 
-def load_policies(run_dir, env, device: str = "cpu") -> dict:
+@dataclass
+class Run:
+    """A finished training run: where it is, what it is called, and its saved configuration."""
+
+    path: Path
+    label: str
+    config: dict
+
+
+def find_runs(paths: list[str | Path]) -> list[Run]:
+    """Runs (folders with ``checkpoints/last.pt``) given directly or anywhere under the given folders."""
+    runs = []
+    for path in map(Path, paths):
+        found = [path] if (path / "checkpoints" / LAST).exists() else sorted(
+            p.parent.parent for p in path.rglob(f"checkpoints/{LAST}")
+        )
+        if not found:
+            raise FileNotFoundError(f"no training run (checkpoints/{LAST}) in {path}")
+        for run in found:
+            config = safe_load(run / "checkpoints" / LAST)["config"]
+            sp = config["selfplay"]
+            scheme = "baseline" if sp["name"] == "none" else sp["name"]
+            role = sp.get("role", {}).get("name")
+            label = f"{scheme}{'/' + role if role and role != 'teammates' else ''} s{config['seed']}"
+            runs.append(Run(run, label, config))
+    labels = [r.label for r in runs]
+    for i, run in enumerate(runs):  # same scheme and seed from two sweeps: tell them apart
+        if labels.count(run.label) > 1:
+            run.label = f"{run.label} ({run.path.name})"
+        runs[i] = run
+    return runs
+
+
+def load_policies(run_dir: str | Path, env, device: str = "cpu") -> dict:
     """The final actors of a training run (its ``checkpoints/last.pt``), one per group, for ``env``."""
-    from pathlib import Path
-
-    from hydra.utils import instantiate
-    from omegaconf import OmegaConf
-
-    from marl_sp.checkpoint import LAST, safe_load
-    from marl_sp.ppo import make_actor
-
     saved = safe_load(Path(run_dir) / "checkpoints" / LAST, map_location=device)
     model = instantiate(OmegaConf.create(saved["config"])["model"], _convert_="object")
     actors = {}
@@ -53,3 +89,198 @@ def load_policies(run_dir, env, device: str = "cpu") -> dict:
         actor.load_state_dict(saved["learners"][group]["actor"])
         actors[group] = actor.requires_grad_(False)
     return actors
+
+
+def mean_ci(values: list[float]) -> tuple[float, float]:
+    """Mean and the half-width of its normal 95% confidence interval."""
+    x = np.asarray(values, dtype=float)
+    half = 1.96 * x.std(ddof=1) / math.sqrt(len(x)) if len(x) > 1 else math.nan
+    return float(x.mean()), float(half)
+
+
+def cross_play(env, predators: dict, prey: dict, *, episodes_per_world: int, seed: int, name: str) -> list[dict]:
+    """Every predator policy against every prey policy, each pair over the same seeded episodes."""
+    rows = []
+    for pred_name, pred in predators.items():
+        for prey_name, pr in prey.items():
+            torch.manual_seed(seed)
+            env.set_seed(seed)
+            records = play(env, {"predator": pred, "prey": pr}, name, episodes_per_world)
+            hits, hits_ci = mean_ci([r["predator/hits"] for r in records])
+            team, team_ci = mean_ci([r["predator/team_return"] for r in records])
+            rate, _ = mean_ci([r["predator/hit_rate"] for r in records])
+            rows.append(
+                {
+                    "predators": pred_name,
+                    "prey": prey_name,
+                    "episodes": len(records),
+                    "hits_mean": hits,
+                    "hits_ci95": hits_ci,
+                    "team_return_mean": team,
+                    "team_return_ci95": team_ci,
+                    "hit_rate_mean": rate,
+                    "per_episode_hits": [r["predator/hits"] for r in records],
+                }
+            )
+    return rows
+
+
+def ratings(rows: list[dict]) -> dict[str, dict[str, tuple[float, float]]]:
+    """OpenSkill (Plackett-Luce) ratings of predator and of prey policies from the cross-play episodes.
+
+    Each (opponent, episode) is a match among all the policies of one side that faced that opponent in
+    that episode, ranked by hits (more is better for predators, fewer for prey).
+    """
+    from openskill.models import PlackettLuce
+
+    model = PlackettLuce()
+    out = {}
+    for side, other, sign in (("predators", "prey", -1.0), ("prey", "predators", 1.0)):
+        players = {name: model.rating(name=name) for name in dict.fromkeys(r[side] for r in rows)}
+        for opponent in dict.fromkeys(r[other] for r in rows):
+            games = [r for r in rows if r[other] == opponent]
+            for episode in range(min(len(r["per_episode_hits"]) for r in games)):
+                teams = [[players[r[side]]] for r in games]
+                scores = [sign * r["per_episode_hits"][episode] for r in games]  # rank 1 is best
+                ranks = [sorted(scores).index(s) + 1 for s in scores]
+                for r, team in zip(games, model.rate(teams, ranks=ranks), strict=True):
+                    players[r[side]] = team[0]
+        out[side] = {name: (p.mu, p.sigma) for name, p in players.items()}
+    return out
+
+
+def write_outputs(rows: list[dict], rated: dict, out: Path) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    fields = [k for k in rows[0] if k != "per_episode_hits"]
+    with (out / "crossplay.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fields)
+        writer.writeheader()
+        writer.writerows({k: r[k] for k in fields} for r in rows)
+    with (out / "ratings.csv").open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["side", "policy", "mu", "sigma", "ordinal"])
+        for side, table in rated.items():
+            for name, (mu, sigma) in sorted(table.items(), key=lambda kv: -(kv[1][0] - 3 * kv[1][1])):
+                writer.writerow([side, name, mu, sigma, mu - 3 * sigma])
+    predators = list(dict.fromkeys(r["predators"] for r in rows))
+    prey = list(dict.fromkeys(r["prey"] for r in rows))
+    cell = {(r["predators"], r["prey"]): r for r in rows}
+    lines = ["# Cross-play", "", f"{rows[0]['episodes']} seeded episodes per pair, the same for every pair.", ""]
+    for metric, title in (("hits", "Hits per episode"), ("team_return", "Predators' team return per episode")):
+        lines += [f"## {title} (mean ± 95% CI; rows: predators, columns: prey)", ""]
+        lines += ["| predators \\ prey | " + " | ".join(prey) + " |", "|---" * (len(prey) + 1) + "|"]
+        for p in predators:
+            values = [f"{cell[p, q][f'{metric}_mean']:.1f} ± {cell[p, q][f'{metric}_ci95']:.1f}" for q in prey]
+            lines.append(f"| {p} | " + " | ".join(values) + " |")
+        lines.append("")
+    lines += ["## OpenSkill ratings (ordinal = mu - 3 sigma)", ""]
+    for side, table in rated.items():
+        lines += [f"| {side} | mu | sigma | ordinal |", "|---|---:|---:|---:|"]
+        for name, (mu, sigma) in sorted(table.items(), key=lambda kv: -(kv[1][0] - 3 * kv[1][1])):
+            lines.append(f"| {name} | {mu:.2f} | {sigma:.2f} | {mu - 3 * sigma:.2f} |")
+        lines.append("")
+    (out / "crossplay.md").write_text("\n".join(lines))
+    heatmap(predators, prey, cell, out / "crossplay.png")
+    return [out / n for n in ("crossplay.csv", "ratings.csv", "crossplay.md", "crossplay.png")]
+
+
+def heatmap(predators: list[str], prey: list[str], cell: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    values = np.array([[cell[p, q]["hits_mean"] for q in prey] for p in predators])
+    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(prey), 1.2 + 0.6 * len(predators)))
+    image = ax.imshow(values, cmap="viridis", aspect="auto")
+    ax.set_xticks(range(len(prey)), prey, rotation=30, ha="right")
+    ax.set_yticks(range(len(predators)), predators)
+    ax.set_xlabel("prey policy")
+    ax.set_ylabel("predator policy")
+    ax.set_title("Cross-play: predators' hits per episode")
+    for i in range(len(predators)):
+        for j in range(len(prey)):
+            ax.text(j, i, f"{values[i, j]:.0f}", ha="center", va="center", color="w" if values[i, j] < values.max() / 2 else "k")
+    fig.colorbar(image, ax=ax, label="hits per episode")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def render_gif(
+    env, policies: dict, path: str | Path, steps: int | None = None, every: int = 2, scale: int = 3
+) -> Path:
+    """One episode of world 0 as a GIF (MAgent2's renderer, its off-map attack events filtered out)."""
+    from PIL import Image
+
+    world = env.worlds[0]
+    world.render_mode = "rgb_array"
+    engine, size = world.env, world.map_size
+    render_info = engine._get_render_info
+
+    def on_map_events(x_range, y_range):
+        # MAgent2 reports some attack events far outside the map; drawing them takes seconds a frame.
+        agents, events = render_info(x_range, y_range)
+        keep = (events[:, 1] >= 0) & (events[:, 1] < size) & (events[:, 2] >= 0) & (events[:, 2] < size)
+        return agents, events[keep]
+
+    engine._get_render_info = on_map_events
+    policy = TensorDictSequential(*[policies[g] for g in env.group_map])
+    frames = []
+    td = env.reset()
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        for t in range(steps or env.max_cycles):
+            if t % every == 0:
+                if world._renderer is not None:  # draw this step's state, not an animation towards it
+                    world._renderer.animation_progress = 10**9
+                frame = Image.fromarray(world.render())
+                frames.append(frame.resize((frame.width * scale, frame.height * scale), Image.NEAREST))
+            td = policy(td)
+            _, td = env.step_and_maybe_reset(td)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=80 * every, loop=0)
+    return path
+
+
+def main(argv: list[str] | None = None) -> list[Path]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", help="run dirs, or sweep dirs to search for runs")
+    parser.add_argument("--episodes", type=int, default=2, help="episodes per world per pair")
+    parser.add_argument("--worlds", type=int, default=4, help="worlds played at once")
+    parser.add_argument("--seed", type=int, default=1234)
+    parser.add_argument("--out", type=Path, default=None, help="default: <first dir>/evaluation")
+    parser.add_argument("--no-references", action="store_true", help="leave out random and greedy play")
+    parser.add_argument("--gif", default=None, help="also render an episode of this run (or 'greedy') to GIF")
+    args = parser.parse_args(argv)
+
+    runs = sorted(find_runs(args.runs), key=lambda r: r.label)
+    env_cfg = dict(runs[0].config["env"])
+    mismatched = [r.label for r in runs if dict(r.config["env"], seed=0) != dict(env_cfg, seed=0)]
+    if mismatched:
+        raise ValueError(f"runs {mismatched} were trained on another env config than {runs[0].label}")
+    if env_cfg["name"] != "adversarial_pursuit":
+        raise ValueError(f"cross-play is for adversarial_pursuit (predators vs prey), got env {env_cfg['name']!r}")
+    env_cfg.update(num_envs=args.worlds, seed=args.seed, return_state=False)
+    env = instantiate(OmegaConf.create(env_cfg))
+    policies = {run.label: load_policies(run.path, env) for run in runs}
+    predators = {label: p["predator"] for label, p in policies.items()}
+    prey = {label: p["prey"] for label, p in policies.items()}
+    if not args.no_references:
+        predators["greedy (scripted)"] = GreedyPredator.for_env(env)
+        predators["random"] = UniformRandomPolicy("predator", env.full_action_spec["predator", "action"].space.n)
+        prey["random"] = UniformRandomPolicy("prey", env.full_action_spec["prey", "action"].space.n)
+    rows = cross_play(env, predators, prey, episodes_per_world=args.episodes, seed=args.seed, name=env_cfg["name"])
+    out = args.out or Path(args.runs[0]) / "evaluation"
+    written = write_outputs(rows, ratings(rows), out)
+    if args.gif:
+        chosen = {"predator": predators["greedy (scripted)"], "prey": prey["random"]} if args.gif == "greedy" else \
+            load_policies(args.gif, env)
+        written.append(render_gif(env, chosen, out / "episode.gif"))
+    for path in written:
+        print(path)
+    return written
+
+
+if __name__ == "__main__":
+    main()

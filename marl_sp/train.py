@@ -17,10 +17,10 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictSequential
-from torchrl.collectors import Collector
 from tqdm import tqdm
 
 from marl_sp.checkpoint import LAST, atomic_save, rng_state, safe_load, set_rng_state
+from marl_sp.collect import BatchCollector
 from marl_sp.config import build, check_config, resolve_train_groups
 from marl_sp.envs.stats import EpisodeStats, mean_records
 from marl_sp.loggers import CSVLogger
@@ -28,7 +28,7 @@ from marl_sp.ppo import GroupLearner
 from marl_sp.selfplay.selfplay import make_selfplay
 
 #: What a resumed run may change of its saved configuration: how long and how it runs, not what it is.
-RESUMABLE = ("total_env_steps", "checkpoint_every", "progress", "device", "torch_threads", "logger")
+RESUMABLE = ("total_env_steps", "checkpoint_every", "progress", "device", "torch_threads", "logger", "collector")
 
 
 def train(cfg: DictConfig, run_dir: str | Path, resume_overrides: list[str] | None = None) -> dict:
@@ -94,13 +94,21 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_overrides: list[str] | No
 
     n_agents = sum(len(agents) for agents in env.group_map.values())
     iterations = math.ceil(cfg.total_env_steps / algo.frames_per_batch)
-    collector = Collector(
+    num_workers = cfg.collector.num_workers
+    if num_workers > 1 and any(sp.role.name != "restart" for sp in selfplay.values()):
+        raise ValueError(
+            f"collector.num_workers={num_workers} works with selfplay=none or selfplay/role=restart only: "
+            "frozen snapshots choose their agents in the main process"
+        )
+    collector = BatchCollector(
         env,
+        cfg.env,
         policy,
         frames_per_batch=algo.frames_per_batch,
-        total_frames=-1,
+        num_envs=algo.num_envs,
+        num_workers=num_workers,
+        env_seed=env_seed,
         device=cfg.device,
-        auto_register_policy_transforms=False,
     )
     generator = torch.Generator().manual_seed(cfg.seed + start)
     bar = tqdm(total=iterations, initial=counters["iteration"], desc="train", disable=not cfg.progress)

@@ -1,0 +1,479 @@
+"""Figures and a summary of a Hydra multirun sweep: ``python -m marl_sp.report <sweep dir> [--out DIR]``.
+
+Reads every job dir (``metrics.csv`` + ``.hydra/config.yaml``) up to 3 levels below the sweep dir and writes
+``fig2.png`` (mean ± std over seeds per label, as the paper's Fig. 2), ``fig3.png`` (every trial per label,
+as Fig. 3), ``menagerie_size.png`` (when the sweep varies ``selfplay.size``) and ``summary.md`` /
+``summary.csv`` (final, best, steps to a threshold and collapse per label and metric).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import warnings
+from dataclasses import dataclass
+from functools import reduce
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+import numpy as np
+from matplotlib.figure import Figure  # a bare Figure renders with Agg and leaves pyplot's state alone
+from omegaconf import OmegaConf
+
+REWARD = "episode_reward_mean"
+HITS = "predator/hits"
+METRICS = (REWARD, HITS, "predator/hit_rate", "predator/team_return")
+DEFAULT_THRESHOLDS = {REWARD: -700.0, HITS: 1000.0, "predator/hit_rate": 0.5, "predator/team_return": 0.0}
+TITLES = {
+    REWARD: "Mean episode reward (sum over all agents, RLlib's episode_reward_mean)",
+    HITS: "Predator hits per episode (predator/hits)",
+}
+YLABELS = {
+    REWARD: "episode reward (sum over all agents)",
+    HITS: "hits per episode (count)",
+    "predator/hit_rate": "hits per attack (fraction)",
+    "predator/team_return": "predator team return per episode",
+}
+STEPS_LABEL = "environment steps (all worlds)"
+SCHEME_ORDER = ("none", "naive", "max_reward")  # the paper's order; other schemes follow alphabetically
+MAX_DEPTH = 3
+
+
+@dataclass
+class Run:
+    """One job of the sweep: what it ran, its config, its metrics (NaN where a cell was empty)."""
+
+    path: Path
+    seed: int
+    scheme: str
+    role: str | None
+    size: int | None
+    config: dict[str, Any]
+    env_steps: np.ndarray
+    metrics: dict[str, np.ndarray]
+    label: str = ""  # scheme, plus " / role" when the sweep has several roles for the scheme
+    group: str = ""  # the trials' group: label, plus " size=N" when the sweep varies selfplay.size
+
+
+# ---------------------------------------------------------------- loading
+
+
+def is_job_dir(d: Path) -> bool:
+    return (d / "metrics.csv").is_file() and (d / ".hydra" / "config.yaml").is_file()
+
+
+def find_job_dirs(sweep_dir: Path, max_depth: int = MAX_DEPTH) -> list[Path]:
+    """Dirs at most ``max_depth`` levels below ``sweep_dir`` holding both a metrics.csv and a Hydra config."""
+    found, level = [], [sweep_dir]
+    for _ in range(max_depth + 1):
+        found += [d for d in level if is_job_dir(d)]
+        level = sorted(c for d in level for c in d.iterdir() if c.is_dir() and not c.name.startswith("."))
+    return sorted(found)
+
+
+def read_metrics(path: Path) -> dict[str, np.ndarray]:
+    """Every column of a metrics.csv as float arrays; empty or non-numeric cells become NaN."""
+    with path.open(newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return {}
+    header, body = rows[0], rows[1:]
+    # a row cut short (a job killed mid-write) is padded with NaN
+    padded = [r + [""] * (len(header) - len(r)) for r in body]
+    return {col: np.array([_to_float(r[i]) for r in padded]) for i, col in enumerate(header)}
+
+
+def _to_float(cell: str) -> float:
+    try:
+        return float(cell)
+    except ValueError:
+        return math.nan
+
+
+def read_config(path: Path) -> dict[str, Any]:
+    """The job's composed config, interpolations resolved where they can be."""
+    cfg = OmegaConf.load(path)
+    try:
+        return OmegaConf.to_container(cfg, resolve=True)
+    except Exception:  # unresolvable interpolations, e.g. ${hydra:...}, take many shapes
+        return OmegaConf.to_container(cfg, resolve=False)
+
+
+def _get(cfg: dict[str, Any], dotted: str) -> Any:
+    node: Any = cfg
+    for key in dotted.split("."):
+        if not isinstance(node, dict) or key not in node:
+            return None
+        node = node[key]
+    return node
+
+
+def load_run(job_dir: Path) -> Run | None:
+    """One job dir as a Run (labels still unset); None, with a warning, when its metrics.csv has no rows."""
+    metrics = read_metrics(job_dir / "metrics.csv")
+    if "env_steps" not in metrics:
+        raise ValueError(f"{job_dir / 'metrics.csv'} has no env_steps column")
+    if len(metrics["env_steps"]) == 0:
+        warnings.warn(f"{job_dir / 'metrics.csv'} has no rows; skipping it", stacklevel=2)
+        return None
+    cfg = read_config(job_dir / ".hydra" / "config.yaml")
+    size = _get(cfg, "selfplay.size")
+    return Run(
+        path=job_dir,
+        seed=int(_get(cfg, "seed") or 0),
+        scheme=str(_get(cfg, "selfplay.name") or "none"),
+        role=_get(cfg, "selfplay.role.name"),
+        size=int(size) if size is not None else None,
+        config=cfg,
+        env_steps=metrics.pop("env_steps"),
+        metrics=metrics,
+    )
+
+
+def assign_labels(runs: list[Run]) -> None:
+    """Set each run's label and group from what varies across the whole sweep."""
+    roles: dict[str, set] = {}
+    for r in runs:
+        roles.setdefault(r.scheme, set()).add(r.role)
+    varies_size = len(selfplay_sizes(runs)) > 1
+    for r in runs:
+        r.label = "baseline (none)" if r.scheme == "none" else r.scheme
+        if len(roles[r.scheme]) > 1:
+            r.label += f" / {r.role}"
+        r.group = r.label + (f" size={r.size}" if varies_size and r.size is not None else "")
+
+
+def selfplay_sizes(runs: list[Run]) -> list[int]:
+    return sorted({r.size for r in runs if r.scheme != "none" and r.size is not None})
+
+
+def _order_key(r: Run) -> tuple:
+    rank = SCHEME_ORDER.index(r.scheme) if r.scheme in SCHEME_ORDER else len(SCHEME_ORDER)
+    return (rank, r.scheme, str(r.role), r.size if r.size is not None else -1, r.seed)
+
+
+def load_runs(sweep_dir: str | Path) -> list[Run]:
+    """A sweep's runs, labelled, ordered: baseline, naive, max_reward, others; then role, size, seed."""
+    sweep_dir = Path(sweep_dir)
+    if not sweep_dir.is_dir():
+        raise FileNotFoundError(f"Sweep dir {sweep_dir} does not exist or is not a directory")
+    runs = [r for d in find_job_dirs(sweep_dir) if (r := load_run(d)) is not None]
+    if not runs:
+        raise FileNotFoundError(
+            f"No runs in {sweep_dir}: no dir up to {MAX_DEPTH} levels below it holds both "
+            "metrics.csv and .hydra/config.yaml"
+        )
+    assign_labels(runs)
+    return sorted(runs, key=_order_key)
+
+
+def groups_of(runs: list[Run]) -> dict[str, list[Run]]:
+    """Runs by trial group, in the runs' order; runs of a group differ only by seed."""
+    out: dict[str, list[Run]] = {}
+    for r in runs:
+        out.setdefault(r.group, []).append(r)
+    return out
+
+
+# ---------------------------------------------------------------- statistics
+
+
+def valid(run: Run, metric: str) -> tuple[np.ndarray, np.ndarray]:
+    """(env_steps, values) of a metric where it is not NaN; empty arrays when the run lacks it."""
+    values = run.metrics.get(metric)
+    if values is None:
+        return np.array([]), np.array([])
+    keep = ~np.isnan(values)
+    return run.env_steps[keep], values[keep]
+
+
+def has_metric(run: Run, metric: str) -> bool:
+    return valid(run, metric)[1].size > 0
+
+
+def aligned(runs: list[Run], metric: str) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, values[run, step]) on the env_steps all runs share (the common prefix when lengths differ)."""
+    steps = reduce(np.intersect1d, [r.env_steps for r in runs])
+    # dict lookup: the last row wins if a step repeats
+    rows = [dict(zip(r.env_steps.tolist(), r.metrics[metric].tolist(), strict=True)) for r in runs]
+    return steps, np.array([[row[s] for s in steps.tolist()] for row in rows])
+
+
+def nan_mean_std(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and population std (ddof=0) over runs (axis 0), ignoring NaN; NaN where no run has a value."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN steps before the first episode ends
+        return np.nanmean(values, axis=0), np.nanstd(values, axis=0)
+
+
+def steps_to(steps: np.ndarray, values: np.ndarray, threshold: float) -> float:
+    """The first env_steps at which the value reaches the threshold; NaN if it never does."""
+    hit = np.nonzero(values >= threshold)[0]
+    return float(steps[hit[0]]) if hit.size else math.nan
+
+
+def max_drop(values: np.ndarray) -> float:
+    """The largest fall below the running best: max over t of (max of values[:t+1]) - values[t]."""
+    return float(np.max(np.maximum.accumulate(values) - values))
+
+
+def collapsed(values: np.ndarray) -> bool:
+    """The run ended having lost more than half of what it gained, and at least a tenth of its best's size:
+    final < best - 0.5 (best - first) and best - final > 0.1 |best| (noise on a flat curve is no collapse)."""
+    first, best, final = values[0], values.max(), values[-1]
+    return bool(final < best - 0.5 * (best - first) and best - final > 0.1 * abs(best))
+
+
+def _mean_std(xs: list[float]) -> tuple[float, float]:
+    return (float(np.mean(xs)), float(np.std(xs))) if xs else (math.nan, math.nan)
+
+
+def summarize_metric(label: str, runs: list[Run], metric: str, threshold: float | None) -> dict[str, Any]:
+    """One summary row: a metric over the seeds of one trial group."""
+    series = [valid(r, metric) for r in runs]
+    final = _mean_std([float(v[-1]) for _, v in series])
+    best = _mean_std([float(v.max()) for _, v in series])
+    drop = _mean_std([max_drop(v) for _, v in series])
+    hits = [] if threshold is None else [steps_to(s, v, threshold) for s, v in series]
+    hits = [x for x in hits if not math.isnan(x)]
+    return {
+        "label": label,
+        "metric": metric,
+        "seeds": len(series),
+        "final_mean": final[0],
+        "final_std": final[1],
+        "best_mean": best[0],
+        "best_std": best[1],
+        "threshold": threshold,
+        "reached": None if threshold is None else len(hits),
+        "steps_to_threshold_mean": _mean_std(hits)[0],
+        "max_drop_mean": drop[0],
+        "max_drop_std": drop[1],
+        "collapsed": sum(collapsed(v) for _, v in series),
+    }
+
+
+def summarize(runs: list[Run], thresholds: dict[str, float] | None = None) -> list[dict[str, Any]]:
+    """The rows of summary.csv: per trial group and per metric of METRICS that its runs have."""
+    thresholds = DEFAULT_THRESHOLDS if thresholds is None else thresholds
+    rows = []
+    for group, members in groups_of(runs).items():
+        for metric in METRICS:
+            having = [r for r in members if has_metric(r, metric)]
+            if having:
+                rows.append(summarize_metric(group, having, metric, thresholds.get(metric)))
+    return rows
+
+
+# ---------------------------------------------------------------- figures
+
+
+def _colors(groups: list[str]) -> dict[str, Any]:
+    palette = matplotlib.colormaps["tab10"].colors
+    return {g: palette[i % len(palette)] for i, g in enumerate(groups)}
+
+
+def _style(ax: Any, title: str, ylabel: str) -> None:
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel(STEPS_LABEL)
+    ax.set_ylabel(ylabel)
+    ax.grid(True, alpha=0.3)
+
+
+def plot_band(ax: Any, runs: list[Run], metric: str, color: Any, label: str) -> None:
+    """Mean over runs, thick, with a ±1 std band."""
+    steps, values = aligned(runs, metric)
+    mean, std = nan_mean_std(values)
+    ax.plot(steps, mean, color=color, lw=2, label=label)
+    ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2, lw=0)
+
+
+def plot_fig2(runs: list[Run], path: Path) -> Path:
+    """Mean ± std over seeds per group against env steps; a second panel for predator hits when present."""
+    metrics = [m for m in (REWARD, HITS) if any(has_metric(r, m) for r in runs)]
+    if not metrics:
+        raise ValueError(f"No run has {REWARD} or {HITS}; nothing to plot")
+    groups = groups_of(runs)
+    colors = _colors(list(groups))
+    fig = Figure(figsize=(7 * len(metrics), 5), layout="constrained")
+    for i, metric in enumerate(metrics):
+        ax = fig.add_subplot(1, len(metrics), i + 1)
+        for g, members in groups.items():
+            having = [r for r in members if metric in r.metrics]
+            if having:
+                plot_band(ax, having, metric, colors[g], f"{g}, n={len(having)} seeds")
+        _style(ax, TITLES[metric], YLABELS[metric])
+        ax.legend(fontsize=8)
+    fig.suptitle("Mean over seeds, shaded ±1 std (population)", fontsize=9)
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def plot_fig3(runs: list[Run], path: Path, metric: str = REWARD) -> Path:
+    """One panel per group: each trial thin, their mean thick, ±1 std shaded."""
+    groups = {g: [r for r in rs if metric in r.metrics] for g, rs in groups_of(runs).items()}
+    groups = {g: rs for g, rs in groups.items() if rs}
+    colors = _colors(list(groups))
+    ncols = min(3, len(groups))
+    nrows = math.ceil(len(groups) / ncols)
+    fig = Figure(figsize=(5 * ncols, 3.8 * nrows), layout="constrained")
+    axes = fig.subplots(nrows, ncols, sharey=True, squeeze=False).ravel()
+    for i, (ax, (g, members)) in enumerate(zip(axes, groups.items(), strict=False)):
+        for r in members:
+            ax.plot(r.env_steps, r.metrics[metric], color=colors[g], lw=0.8, alpha=0.5)
+        plot_band(ax, members, metric, colors[g], "mean ± std")
+        ax.plot([], [], color=colors[g], lw=0.8, alpha=0.5, label=f"trials (n={len(members)})")
+        _style(ax, g, YLABELS[metric])
+        # axis labels on the outer panels only; x ticks stay on all, as a last row may be short
+        ax.set_ylabel(YLABELS[metric] if i % ncols == 0 else "")
+        ax.set_xlabel(STEPS_LABEL if i + ncols >= len(groups) else "")
+        ax.legend(fontsize=8)
+    for ax in axes[len(groups) :]:
+        ax.set_visible(False)
+    fig.suptitle(f"{TITLES[metric]}: every trial", fontsize=11)
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def plot_menagerie_size(runs: list[Run], path: Path, metric: str = REWARD) -> Path:
+    """Final value (mean ± std over seeds) against menagerie size, one line per scheme; baseline as a band."""
+    fig = Figure(figsize=(7, 5), layout="constrained")
+    ax = fig.add_subplot()
+    selfplay = [r for r in runs if r.scheme != "none" and r.size is not None and has_metric(r, metric)]
+    labels = list(dict.fromkeys(r.label for r in selfplay))
+    colors = _colors(list(dict.fromkeys(r.label for r in runs)))  # the colours fig2 gives these labels
+    for label in labels:
+        by_size: dict[int, list[float]] = {}
+        for r in selfplay:
+            if r.label == label:
+                by_size.setdefault(r.size, []).append(float(valid(r, metric)[1][-1]))
+        sizes = sorted(by_size)
+        stats = [_mean_std(by_size[s]) for s in sizes]
+        means, stds = zip(*stats, strict=True)
+        ax.errorbar(sizes, means, yerr=stds, color=colors[label], marker="o", capsize=4, label=label)
+    baseline = [float(valid(r, metric)[1][-1]) for r in runs if r.scheme == "none" and has_metric(r, metric)]
+    if baseline:
+        mean, std = _mean_std(baseline)
+        ax.axhline(mean, color="gray", ls="--", label=f"baseline (none), n={len(baseline)}")
+        ax.axhspan(mean - std, mean + std, color="gray", alpha=0.15, lw=0)
+    ax.set_xticks(selfplay_sizes(runs))
+    ax.set_title(f"Final {metric} vs menagerie size (mean ± std over seeds)", fontsize=10)
+    ax.set_xlabel("menagerie size (snapshots)")
+    ax.set_ylabel(YLABELS[metric])
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=120)
+    return path
+
+
+# ---------------------------------------------------------------- summary files
+
+
+def _missing(x: Any) -> bool:
+    return x is None or (isinstance(x, float) and math.isnan(x))
+
+
+def _pm(mean: float, std: float) -> str:
+    """mean ± std with as many decimals as the mean's size calls for, the same for both."""
+    if _missing(mean):
+        return "–"
+    decimals = 1 if abs(mean) >= 100 else 2 if abs(mean) >= 1 else 3
+    return f"{mean:.{decimals}f} ± {std:.{decimals}f}"
+
+
+def _distinct(runs: list[Run], key: str) -> str:
+    return ", ".join(sorted({str(_get(r.config, key)) for r in runs}))
+
+
+def markdown_summary(runs: list[Run], rows: list[dict[str, Any]], sweep_dir: Path) -> str:
+    """summary.md: a header, the definitions, then one table per metric."""
+    lines = [
+        f"# Sweep summary: `{sweep_dir}`",
+        "",
+        f"- runs: {len(runs)} in {len(groups_of(runs))} groups",
+        f"- env: {_distinct(runs, 'env.name')}",
+        f"- algo: {_distinct(runs, 'algo.name')}",
+        "- mean ± std over seeds; std is the population std (ddof=0), so 0 with one seed",
+        "- final: each run's last non-empty value; best: its maximum over the run",
+        "- steps to threshold: first env_steps at which the value ≥ threshold, mean over the runs that "
+        "reached it, with how many did",
+        "- max drop: per run, the largest fall below its running best, max_t(max_{s≤t} v_s − v_t)",
+        "- collapsed: runs whose final value < best − 0.5 (best − first value) and best − final > 0.1 |best|, "
+        "i.e. that lost more than half of what they had gained, by more than a tenth of their best",
+    ]
+    for metric in METRICS:
+        lines += _metric_table([r for r in rows if r["metric"] == metric], metric)
+    return "\n".join(lines) + "\n"
+
+
+def _metric_table(rows: list[dict[str, Any]], metric: str) -> list[str]:
+    if not rows:
+        return []
+    threshold = rows[0]["threshold"]
+    header = f"steps to ≥ {threshold:g}" if threshold is not None else "steps to threshold"
+    out = [
+        "",
+        f"## {metric}" + (f" (threshold ≥ {threshold:g})" if threshold is not None else ""),
+        "",
+        f"| label | seeds | final | best | {header} | reached | max drop | collapsed |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        steps = r["steps_to_threshold_mean"]
+        reached = "–" if r["reached"] is None else f"{r['reached']}/{r['seeds']}"
+        out.append(
+            f"| {r['label']} | {r['seeds']} | {_pm(r['final_mean'], r['final_std'])} "
+            f"| {_pm(r['best_mean'], r['best_std'])} | {'–' if math.isnan(steps) else f'{steps:,.0f}'} "
+            f"| {reached} "
+            f"| {_pm(r['max_drop_mean'], r['max_drop_std'])} | {r['collapsed']}/{r['seeds']} |"
+        )
+    return out
+
+
+def write_csv(rows: list[dict[str, Any]], path: Path) -> Path:
+    """summary.csv, NaN and None as empty cells (as metrics.csv writes them)."""
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, list(rows[0]) if rows else ["label", "metric"])
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: "" if _missing(v) else v for k, v in row.items()})
+    return path
+
+
+# ---------------------------------------------------------------- CLI
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m marl_sp.report", description=__doc__.splitlines()[0])
+    p.add_argument("sweep_dir", type=Path, help="a Hydra multirun dir (job dirs up to 3 levels below)")
+    p.add_argument("--out", type=Path, default=None, help="output dir (default: <sweep dir>/report)")
+    p.add_argument("--threshold-reward", type=float, default=DEFAULT_THRESHOLDS[REWARD])
+    p.add_argument("--threshold-hits", type=float, default=DEFAULT_THRESHOLDS[HITS])
+    p.add_argument("--threshold-hit-rate", type=float, default=DEFAULT_THRESHOLDS["predator/hit_rate"])
+    p.add_argument("--threshold-team-return", type=float, default=DEFAULT_THRESHOLDS["predator/team_return"])
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> list[Path]:
+    """Write the figures and summaries of a sweep; returns (and prints) the written paths."""
+    args = parse_args(argv)
+    given = (args.threshold_reward, args.threshold_hits, args.threshold_hit_rate, args.threshold_team_return)
+    thresholds = dict(zip(METRICS, given, strict=True))
+    runs = load_runs(args.sweep_dir)
+    out = args.out if args.out is not None else args.sweep_dir / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    rows = summarize(runs, thresholds)
+    written = [plot_fig2(runs, out / "fig2.png"), plot_fig3(runs, out / "fig3.png")]
+    if len(selfplay_sizes(runs)) > 1:
+        written.append(plot_menagerie_size(runs, out / "menagerie_size.png"))
+    (out / "summary.md").write_text(markdown_summary(runs, rows, args.sweep_dir))
+    written += [out / "summary.md", write_csv(rows, out / "summary.csv")]
+    for path in written:
+        print(path)
+    return written
+
+
+if __name__ == "__main__":
+    main()
