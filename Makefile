@@ -2,7 +2,8 @@
 PY := .venv/bin/python
 STAMP := .venv/.installed-stamp
 
-.PHONY: install run test bench lint format clean
+.PHONY: install run test bench lint format reproduce clean
+REPRO_DIR ?= outputs/cpu_repro
 
 install: $(STAMP)
 
@@ -14,14 +15,23 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e ".[dev]"
 	touch $(STAMP)
 
-run: install  ## the main job on a small default
-	$(PY) -m marl_sp.rollout
+run: install  ## the main job: the paper's best scheme (max-reward self-play), map 45, about 5 minutes
+	$(PY) -m marl_sp.train selfplay=max_reward
 
 test: install
 	$(PY) -m pytest
 
 bench: install
 	$(PY) benchmarks/bench_env.py
+	$(PY) benchmarks/bench_train.py
+
+# The paper's comparison scaled to ~40 minutes on 2 cores, its report and cross-play, into docs/results.
+reproduce: install
+	$(PY) -m marl_sp.train -m experiment=cpu_repro hydra.sweep.dir=$(REPRO_DIR)
+	$(PY) -m marl_sp.report $(REPRO_DIR) --out docs/results
+	$(PY) -m marl_sp.evaluate $(REPRO_DIR) --episodes 2 --out docs/results/evaluation \
+		--gif "$(REPRO_DIR)/seed=0,selfplay=max_reward"
+	@echo "results: docs/results (fig2.png, fig3.png, summary.md) and docs/results/evaluation (cross-play)"
 
 lint: install
 	$(PY) -m ruff check marl_sp tests benchmarks

@@ -207,13 +207,12 @@ def heatmap(predators: list[str], prey: list[str], cell: dict, path: Path) -> No
     plt.close(fig)
 
 
-def render_gif(
-    env, policies: dict, path: str | Path, steps: int | None = None, every: int = 2, scale: int = 3
-) -> Path:
+def render_gif(env, policies: dict, path: str | Path, steps: int | None = None, every: int = 2) -> Path:
     """One episode of world 0 as a GIF (MAgent2's renderer, its off-map attack events filtered out)."""
     from PIL import Image
 
     world = env.worlds[0]
+    scale = max(1, round(400 / (8 * world.map_size)))  # small maps drawn larger
     world.render_mode = "rgb_array"
     engine, size = world.env, world.map_size
     render_info = engine._get_render_info

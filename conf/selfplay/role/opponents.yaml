@@ -2,5 +2,5 @@
 # against it; the current policy learns only from the worlds where it plays.
 _target_: marl_sp.selfplay.Role
 name: opponents
-frozen_share: 0.5
+frozen_share: 0.25
 resample_every: 1

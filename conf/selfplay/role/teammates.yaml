@@ -2,5 +2,5 @@
 # policy's agents' transitions train it.
 _target_: marl_sp.selfplay.Role
 name: teammates
-frozen_share: 0.5
+frozen_share: 0.2
 resample_every: 1
