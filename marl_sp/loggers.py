@@ -73,7 +73,7 @@ class WandbLogger:
     def __init__(
         self,
         run_dir: str | os.PathLike,
-        config: dict,
+        run_config: dict,
         *,
         project: str = "marl_sp",
         entity: str | None = None,
@@ -96,7 +96,7 @@ class WandbLogger:
             job_type=job_type,
             name=name,
             tags=list(tags or []),
-            config=config,
+            config=run_config,
             dir=str(run_dir),
             id=resume_id,
             resume="allow" if resume_id else None,

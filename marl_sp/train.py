@@ -189,7 +189,8 @@ def _extra_loggers(cfg: DictConfig, run_dir: Path, saved: dict | None) -> list:
         return []
     config = OmegaConf.to_container(cfg, resolve=True)
     resume_id = saved.get("wandb_id") if saved else None
-    return [build(cfg.logger, run_dir=str(run_dir), config=config, resume_id=resume_id)]
+    make_logger = build(cfg.logger, _partial_=True)  # the run config holds _target_s: not to be built
+    return [make_logger(run_dir=str(run_dir), run_config=config, resume_id=resume_id)]
 
 
 def _progress(row: dict) -> dict:

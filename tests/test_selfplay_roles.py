@@ -170,3 +170,27 @@ def test_schemes_train_end_to_end_and_log_every_decision(make_cfg, tmp_path, sch
     )
     if scheme == "naive":  # fifo: one admission per iteration
         assert sum(e["event"] == "admit" for e in events) == 1 + len(rows)
+
+
+def test_menagerie_snapshots_are_the_parameters_that_collected_and_survive_resume(make_cfg, tmp_path):
+    # fifo admits every iteration the policy that collected that iteration's batch: the policy as it was
+    # after the previous update, i.e. in the previous iteration's checkpoint.
+    from marl_sp.checkpoint import safe_load
+    from marl_sp.selfplay import Menagerie
+
+    cfg = make_cfg(*TINY, "selfplay=naive", "selfplay.size=5", "checkpoint_every=1", "total_env_steps=200")
+    train(cfg, tmp_path)
+    actors = {1: safe_load(tmp_path / "checkpoints" / "last.pt")["learners"]["predator"]["actor"]}
+    for iteration in (2, 3):  # each a resumed run: the menagerie must come back from disk intact
+        train(cfg, tmp_path, resume_overrides=[f"total_env_steps={200 * iteration}"])
+        actors[iteration] = safe_load(tmp_path / "checkpoints" / "last.pt")["learners"]["predator"]["actor"]
+    saved = safe_load(tmp_path / "checkpoints" / "last.pt")["selfplay"]["predator"]["menagerie"]
+    menagerie = Menagerie(5, tmp_path / "menagerie" / "predator")
+    menagerie.load_state_dict(saved)
+    by_iteration = {m.iteration: m for m in menagerie}
+    assert sorted(by_iteration) == [0, 1, 2, 3]
+    for iteration in (2, 3):
+        params = by_iteration[iteration].params.flatten_keys(".")
+        for key, value in actors[iteration - 1].items():
+            assert torch.equal(params[key], value), f"snapshot of iteration {iteration}: {key}"
+    assert all(m.reward == m.reward for m in menagerie.members[1:]), "admitted snapshots carry their reward"

@@ -264,3 +264,14 @@ def test_unknown_config_group_choice_lists_the_choices():
     result = run_cli("algo=ppo_turbo", "hydra.run.dir=/tmp/marl_sp_never")
     assert result.returncode != 0
     assert "ppo_turbo" in result.stderr and "ppo_fast" in result.stderr and "ppo_rllib" in result.stderr
+
+
+def test_wandb_logger_runs_offline_without_a_network(make_cfg, tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    start = time.time()
+    train(make_cfg(*TINY, "total_env_steps=400", "logger=wandb"), tmp_path)
+    assert time.time() - start < 120
+    runs = list((tmp_path / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1 and any(runs[0].glob("*.wandb"))
+    assert safe_load(tmp_path / "checkpoints" / "last.pt")["wandb_id"]

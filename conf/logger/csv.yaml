@@ -1,2 +1,2 @@
-# metrics.csv in the run dir only (it is always written).
-name: csv
+# metrics.csv in the run dir only (it is always written, whichever logger is chosen).
+_target_: null

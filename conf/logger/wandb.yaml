@@ -1,5 +1,4 @@
 # wandb as well as metrics.csv. Offline unless mode=online; it never blocks on a missing network.
-name: wandb
 _target_: marl_sp.loggers.WandbLogger
 project: marl_sp
 entity: null
