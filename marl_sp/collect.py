@@ -23,8 +23,18 @@ class BatchCollector:
     are stitched back to ``[num_envs, T]``, worlds in worker order.
     """
 
-    def __init__(self, env, env_cfg: DictConfig, policy, *, frames_per_batch: int, num_envs: int,
-                 num_workers: int, env_seed: int, device: str) -> None:
+    def __init__(
+        self,
+        env,
+        env_cfg: DictConfig,
+        policy,
+        *,
+        frames_per_batch: int,
+        num_envs: int,
+        num_workers: int,
+        env_seed: int,
+        device: str,
+    ) -> None:
         if not isinstance(num_workers, int) or num_workers < 1:
             raise ValueError(f"collector.num_workers must be an integer >= 1, got {num_workers!r}")
         if num_envs % num_workers:
@@ -32,15 +42,22 @@ class BatchCollector:
                 f"collector.num_workers ({num_workers}) must divide the number of worlds ({num_envs} = "
                 "algo.frames_per_batch / algo.rollout_fragment)"
             )
-        common = dict(frames_per_batch=frames_per_batch, total_frames=-1, auto_register_policy_transforms=False)
+        common = dict(
+            frames_per_batch=frames_per_batch, total_frames=-1, auto_register_policy_transforms=False
+        )
         if num_workers == 1:
             self.collector = Collector(env, policy, device=device, **common)
         else:
             plain = OmegaConf.to_container(env_cfg, resolve=True)
             per_worker = num_envs // num_workers
             makers = [
-                functools.partial(_make_worker_env, plain, num_envs=per_worker, seed=env_seed + 104729 * i,
-                                  return_state="state" in env.observation_spec.keys())
+                functools.partial(
+                    _make_worker_env,
+                    plain,
+                    num_envs=per_worker,
+                    seed=env_seed + 104729 * i,
+                    return_state="state" in env.observation_spec.keys(),
+                )
                 for i in range(num_workers)
             ]
             self.collector = MultiSyncCollector(makers, policy, device=device, **common)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 
 def check_config(cfg: DictConfig) -> None:
@@ -18,6 +18,47 @@ def check_config(cfg: DictConfig) -> None:
         raise ValueError(f"device {cfg.device!r} is not a torch device (e.g. cpu, cuda, cuda:1)") from err
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {cfg.device!r} asked for, but CUDA is not available here; use device=cpu")
+
+
+#: What a resumed run may change of its saved configuration: how long and how it runs, not what it is.
+RESUMABLE = (
+    "total_env_steps",
+    "checkpoint_every",
+    "progress",
+    "device",
+    "torch_threads",
+    "logger",
+    "collector",
+)
+
+
+def resumed_config(saved: dict, cfg: DictConfig, overrides: list[str]) -> DictConfig:
+    """A checkpoint's configuration, with the keys the user overrode taken from the composed ``cfg``."""
+    resumed = OmegaConf.create(saved)
+    for override in overrides:
+        key = override.split("=", 1)[0].lstrip("+~")
+        if key.split(".")[0].split("/")[0] not in RESUMABLE:
+            raise ValueError(
+                f"a resumed run keeps its configuration; {key!r} cannot change (can: {list(RESUMABLE)})"
+            )
+        key = key.replace("/", ".")  # a group choice (logger=wandb) brings the whole group
+        OmegaConf.update(resumed, key, OmegaConf.select(cfg, key), merge=False)
+    return resumed
+
+
+def check_selfplay(cfg: DictConfig, selfplay: dict, train_groups: list[str]) -> None:
+    """Self-play needs learning groups, and frozen snapshots need the worlds in this process."""
+    idle = [g for g in selfplay if g not in train_groups]
+    if idle:
+        raise ValueError(
+            f"selfplay.groups {idle} do not learn (train_groups: {train_groups}): nothing to self-play"
+        )
+    workers = cfg.collector.num_workers
+    if workers != 1 and any(sp.role.name != "restart" for sp in selfplay.values()):
+        raise ValueError(
+            f"collector.num_workers={workers} works with selfplay=none or selfplay/role=restart only: "
+            "frozen snapshots choose their agents in the main process"
+        )
 
 
 def resolve_train_groups(cfg: DictConfig, env) -> list[str]:

@@ -30,7 +30,9 @@ from marl_sp.scripted import GreedyPredator, UniformRandomPolicy
 
 
 @torch.no_grad()
-def play(env, policies: dict, name: str, episodes_per_world: int = 1, tag_penalty: float = -0.2) -> list[dict]:
+def play(
+    env, policies: dict, name: str, episodes_per_world: int = 1, tag_penalty: float = -0.2
+) -> list[dict]:
     """Episode records of ``policies`` (group -> module writing ``(group, "action")``) in ``env``.
 
     Actions are sampled from the policies (``ExplorationType.RANDOM``), as in training. Each world
@@ -59,8 +61,10 @@ def find_runs(paths: list[str | Path]) -> list[Run]:
     """Runs (folders with ``checkpoints/last.pt``) given directly or anywhere under the given folders."""
     runs = []
     for path in map(Path, paths):
-        found = [path] if (path / "checkpoints" / LAST).exists() else sorted(
-            p.parent.parent for p in path.rglob(f"checkpoints/{LAST}")
+        found = (
+            [path]
+            if (path / "checkpoints" / LAST).exists()
+            else sorted(p.parent.parent for p in path.rglob(f"checkpoints/{LAST}"))
         )
         if not found:
             raise FileNotFoundError(f"no training run (checkpoints/{LAST}) in {path}")
@@ -98,7 +102,9 @@ def mean_ci(values: list[float]) -> tuple[float, float]:
     return float(x.mean()), float(half)
 
 
-def cross_play(env, predators: dict, prey: dict, *, episodes_per_world: int, seed: int, name: str) -> list[dict]:
+def cross_play(
+    env, predators: dict, prey: dict, *, episodes_per_world: int, seed: int, name: str
+) -> list[dict]:
     """Every predator policy against every prey policy, each pair over the same seeded episodes."""
     rows = []
     for pred_name, pred in predators.items():
@@ -165,12 +171,22 @@ def write_outputs(rows: list[dict], rated: dict, out: Path) -> list[Path]:
     predators = list(dict.fromkeys(r["predators"] for r in rows))
     prey = list(dict.fromkeys(r["prey"] for r in rows))
     cell = {(r["predators"], r["prey"]): r for r in rows}
-    lines = ["# Cross-play", "", f"{rows[0]['episodes']} seeded episodes per pair, the same for every pair.", ""]
-    for metric, title in (("hits", "Hits per episode"), ("team_return", "Predators' team return per episode")):
+    lines = [
+        "# Cross-play",
+        "",
+        f"{rows[0]['episodes']} seeded episodes per pair, the same for every pair.",
+        "",
+    ]
+    for metric, title in (
+        ("hits", "Hits per episode"),
+        ("team_return", "Predators' team return per episode"),
+    ):
         lines += [f"## {title} (mean ± 95% CI; rows: predators, columns: prey)", ""]
         lines += ["| predators \\ prey | " + " | ".join(prey) + " |", "|---" * (len(prey) + 1) + "|"]
         for p in predators:
-            values = [f"{cell[p, q][f'{metric}_mean']:.1f} ± {cell[p, q][f'{metric}_ci95']:.1f}" for q in prey]
+            values = [
+                f"{cell[p, q][f'{metric}_mean']:.1f} ± {cell[p, q][f'{metric}_ci95']:.1f}" for q in prey
+            ]
             lines.append(f"| {p} | " + " | ".join(values) + " |")
         lines.append("")
     lines += ["## OpenSkill ratings (ordinal = mu - 3 sigma)", ""]
@@ -200,7 +216,14 @@ def heatmap(predators: list[str], prey: list[str], cell: dict, path: Path) -> No
     ax.set_title("Cross-play: predators' hits per episode")
     for i in range(len(predators)):
         for j in range(len(prey)):
-            ax.text(j, i, f"{values[i, j]:.0f}", ha="center", va="center", color="w" if values[i, j] < values.max() / 2 else "k")
+            ax.text(
+                j,
+                i,
+                f"{values[i, j]:.0f}",
+                ha="center",
+                va="center",
+                color="w" if values[i, j] < values.max() / 2 else "k",
+            )
     fig.colorbar(image, ax=ax, label="hits per episode")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -255,26 +278,36 @@ def main(argv: list[str] | None = None) -> list[Path]:
 
     runs = sorted(find_runs(args.runs), key=lambda r: r.label)
     env_cfg = dict(runs[0].config["env"])
-    mismatched = [r.label for r in runs if dict(r.config["env"], seed=0) != dict(env_cfg, seed=0)]
+    same = lambda env: dict(env, seed=None, device=None, num_envs=None)  # noqa: E731  (what may differ)
+    mismatched = [r.label for r in runs if same(r.config["env"]) != same(env_cfg)]
     if mismatched:
         raise ValueError(f"runs {mismatched} were trained on another env config than {runs[0].label}")
     if env_cfg["name"] != "adversarial_pursuit":
-        raise ValueError(f"cross-play is for adversarial_pursuit (predators vs prey), got env {env_cfg['name']!r}")
-    env_cfg.update(num_envs=args.worlds, seed=args.seed, return_state=False)
+        raise ValueError(
+            f"cross-play is for adversarial_pursuit (predators vs prey), got env {env_cfg['name']!r}"
+        )
+    env_cfg.update(num_envs=args.worlds, seed=args.seed, return_state=False, device="cpu")
     env = instantiate(OmegaConf.create(env_cfg))
     policies = {run.label: load_policies(run.path, env) for run in runs}
     predators = {label: p["predator"] for label, p in policies.items()}
     prey = {label: p["prey"] for label, p in policies.items()}
     if not args.no_references:
         predators["greedy (scripted)"] = GreedyPredator.for_env(env)
-        predators["random"] = UniformRandomPolicy("predator", env.full_action_spec["predator", "action"].space.n)
+        predators["random"] = UniformRandomPolicy(
+            "predator", env.full_action_spec["predator", "action"].space.n
+        )
         prey["random"] = UniformRandomPolicy("prey", env.full_action_spec["prey", "action"].space.n)
-    rows = cross_play(env, predators, prey, episodes_per_world=args.episodes, seed=args.seed, name=env_cfg["name"])
+    rows = cross_play(
+        env, predators, prey, episodes_per_world=args.episodes, seed=args.seed, name=env_cfg["name"]
+    )
     out = args.out or Path(args.runs[0]) / "evaluation"
     written = write_outputs(rows, ratings(rows), out)
     if args.gif:
-        chosen = {"predator": predators["greedy (scripted)"], "prey": prey["random"]} if args.gif == "greedy" else \
-            load_policies(args.gif, env)
+        chosen = (
+            {"predator": predators["greedy (scripted)"], "prey": prey["random"]}
+            if args.gif == "greedy"
+            else load_policies(args.gif, env)
+        )
         written.append(render_gif(env, chosen, out / "episode.gif"))
     for path in written:
         print(path)

@@ -19,6 +19,7 @@ class CSVLogger:
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.columns: list[str] = []
         if self.path.exists():
             with self.path.open(newline="") as f:
@@ -31,6 +32,8 @@ class CSVLogger:
             return list(csv.DictReader(f))
 
     def truncate_after(self, iteration: int) -> None:
+        if not self.path.exists():
+            return
         kept = [r for r in self.rows() if int(float(r["iteration"])) <= iteration]
         self._rewrite(kept)
 
@@ -110,9 +113,13 @@ class WandbLogger:
             warnings.warn(f"wandb online init failed ({err}); logging offline instead", stacklevel=2)
             self.run = wandb.init(mode="offline", **kwargs)
         self.id = self.run.id
+        # Charts against our own iteration, not wandb's step: a resumed run logs the iterations past its
+        # checkpoint again, which wandb's monotonic step would drop.
+        self.run.define_metric("iteration")
+        self.run.define_metric("*", step_metric="iteration")
 
     def log(self, row: dict[str, Any]) -> None:
-        self.run.log({k: v for k, v in row.items() if v is not None}, step=int(row["iteration"]))
+        self.run.log({k: v for k, v in row.items() if v is not None})
 
     def close(self) -> None:
         self.run.finish()

@@ -245,8 +245,7 @@ class GroupLearner:
         RLlib (and transitions it does not learn from are dropped). A centralised critic needs the whole group
         at each step, so its minibatches are of env steps, each carrying all the group's agents.
         """
-        keys = [k for k in batch.get(self.group).keys(True, True) if k != "next"]
-        group = batch.get(self.group).select(*keys).reshape(-1, self.n_agents)
+        group = batch.get(self.group).reshape(-1, self.n_agents)
         if self.centralised:
             data = TensorDict({self.group: group}, batch_size=group.shape[:1])
             if "state" in self.critic.in_keys:

@@ -400,7 +400,8 @@ def markdown_summary(runs: list[Run], rows: list[dict[str, Any]], sweep_dir: Pat
         "- steps to threshold: first env_steps at which the value ≥ threshold, mean over the runs that "
         "reached it, with how many did",
         "- max drop: per run, the largest fall below its running best, max_t(max_{s≤t} v_s − v_t)",
-        "- collapsed: runs whose final value < best − 0.5 (best − first value) and best − final > 0.1 |best|, "
+        "- collapsed: runs whose final value < best − 0.5 (best − first value) "
+        "and best − final > 0.1 |best|, "
         "i.e. that lost more than half of what they had gained, by more than a tenth of their best",
     ]
     for metric in METRICS:

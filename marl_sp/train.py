@@ -21,34 +21,25 @@ from tqdm import tqdm
 
 from marl_sp.checkpoint import LAST, atomic_save, rng_state, safe_load, set_rng_state
 from marl_sp.collect import BatchCollector
-from marl_sp.config import build, check_config, resolve_train_groups
+from marl_sp.config import build, check_config, check_selfplay, resolve_train_groups, resumed_config
 from marl_sp.envs.stats import EpisodeStats, mean_records
 from marl_sp.loggers import CSVLogger
 from marl_sp.ppo import GroupLearner
 from marl_sp.selfplay.selfplay import make_selfplay
 
-#: What a resumed run may change of its saved configuration: how long and how it runs, not what it is.
-RESUMABLE = ("total_env_steps", "checkpoint_every", "progress", "device", "torch_threads", "logger", "collector")
-
 
 def train(cfg: DictConfig, run_dir: str | Path, resume_overrides: list[str] | None = None) -> dict:
     """Train per ``cfg`` in ``run_dir``; the last metrics row.
 
-    If ``run_dir`` holds a checkpoint, the run resumes from it with its own saved configuration, changed
-    only by ``resume_overrides`` (``key=value`` strings for the ``RESUMABLE`` keys, e.g. a larger budget).
+    If ``run_dir`` holds a checkpoint, the run resumes from it with its own saved configuration; the keys
+    named by ``resume_overrides`` (command-line overrides, e.g. a larger ``total_env_steps``) take their
+    values from ``cfg``, and only ``RESUMABLE`` ones may.
     """
     run_dir = Path(run_dir)
     checkpoint = run_dir / "checkpoints" / LAST
     saved = safe_load(checkpoint) if checkpoint.exists() else None
     if saved is not None:
-        cfg = OmegaConf.create(saved["config"])
-        for override in resume_overrides or []:
-            key = override.split("=", 1)[0].lstrip("+")
-            if key.split(".")[0] not in RESUMABLE:
-                raise ValueError(
-                    f"a resumed run keeps its configuration; {key!r} cannot change (can: {RESUMABLE})"
-                )
-            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([override.lstrip("+")]))
+        cfg = resumed_config(saved["config"], cfg, resume_overrides or [])
     check_config(cfg)
     if cfg.torch_threads:
         torch.set_num_threads(int(cfg.torch_threads))
@@ -68,13 +59,14 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_overrides: list[str] | No
         env,
         actors,
         num_envs=algo.num_envs,
-        episode_length=env.max_cycles,
+        episode_length=cfg.env.get("max_cycles"),
         run_dir=run_dir,
         seed=cfg.seed,
     )
+    check_selfplay(cfg, selfplay, train_groups)
     policy = TensorDictSequential(*actors.values())
     stats = EpisodeStats.for_env(env, cfg.env.name, cfg.env.get("tag_penalty", -0.2))
-    recent = deque(maxlen=max(algo.num_envs, 1))  # episodes behind each row's means, as RLlib smooths
+    recent = deque(maxlen=algo.num_envs)  # episodes behind each row's means, as RLlib smooths
     csv_log = CSVLogger(run_dir / "metrics.csv")
     counters = {"iteration": 0, "env_steps": 0, "agent_steps": 0, "wall_s": 0.0}
     if saved is not None:
@@ -87,26 +79,22 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_overrides: list[str] | No
         for group, sp in selfplay.items():
             sp.truncate_log_after(counters["iteration"])
             sp.load_state_dict(saved["selfplay"][group])
-    else:
+    else:  # a fresh start: rows and events a killed run left before its first checkpoint are void
+        csv_log.truncate_after(0)
         for sp in selfplay.values():
+            sp.truncate_log_after(-1)
             sp.start(iteration=0)
     loggers = [csv_log] + _extra_loggers(cfg, run_dir, saved)
 
     n_agents = sum(len(agents) for agents in env.group_map.values())
     iterations = math.ceil(cfg.total_env_steps / algo.frames_per_batch)
-    num_workers = cfg.collector.num_workers
-    if num_workers > 1 and any(sp.role.name != "restart" for sp in selfplay.values()):
-        raise ValueError(
-            f"collector.num_workers={num_workers} works with selfplay=none or selfplay/role=restart only: "
-            "frozen snapshots choose their agents in the main process"
-        )
     collector = BatchCollector(
         env,
         cfg.env,
         policy,
         frames_per_batch=algo.frames_per_batch,
         num_envs=algo.num_envs,
-        num_workers=num_workers,
+        num_workers=cfg.collector.num_workers,
         env_seed=env_seed,
         device=cfg.device,
     )
@@ -120,7 +108,11 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_overrides: list[str] | No
             batch = next(batches)
             t1 = time.perf_counter()
             recent.extend(stats.update(batch))
-            played = {g: sp.after_collection(counters["iteration"] + 1, batch) for g, sp in selfplay.items()}
+            # the gate's view of the policy that collected, and which snapshot played, before a new draw
+            played = {
+                g: {**sp.after_collection(counters["iteration"] + 1, batch), **sp.metrics()}
+                for g, sp in selfplay.items()
+            }
             learned = {g: learners[g].update(batch, generator) for g in train_groups}
             t2 = time.perf_counter()
 
@@ -135,11 +127,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_overrides: list[str] | No
                 **counters,
                 **mean_records(list(recent)),
                 **{f"{g}/{k}": v for g, group_stats in learned.items() for k, v in group_stats.items()},
-                **{
-                    f"{g}/{k}": v
-                    for g, sp in selfplay.items()
-                    for k, v in {**played[g], **sp.metrics()}.items()
-                },
+                **{f"{g}/{k}": v for g, sp_stats in played.items() for k, v in sp_stats.items()},
                 "env_steps_per_s": algo.frames_per_batch / (t2 - t0),
                 "agent_steps_per_s": algo.frames_per_batch * n_agents / (t2 - t0),
                 "collect_s": t1 - t0,
@@ -181,7 +169,7 @@ def save_checkpoint(path: Path, cfg, counters, learners, selfplay, recent, logge
         path,
     )
     for sp in selfplay.values():
-        sp.menagerie.collect_garbage()
+        sp.menagerie.collect_garbage(keep=sp.kept_snapshots())
 
 
 def _extra_loggers(cfg: DictConfig, run_dir: Path, saved: dict | None) -> list:
@@ -212,7 +200,9 @@ def main(cfg: DictConfig) -> None:
             raise FileNotFoundError(
                 f"resume={cfg.resume!r}: no checkpoint at {run_dir / 'checkpoints' / LAST}"
             )
-        overrides = [o for o in HydraConfig.get().overrides.task if not o.startswith(("resume=", "hydra."))]
+        overrides = [
+            o for o in HydraConfig.get().overrides.task if not o.startswith(("resume=", "hydra.", "hydra/"))
+        ]
     row = train(cfg, run_dir, resume_overrides=overrides)
     print(f"\nmetrics:    {run_dir / 'metrics.csv'}\ncheckpoint: {run_dir / 'checkpoints' / LAST}")
     if row:

@@ -1,4 +1,4 @@
-"""Sweeps through Hydra's launchers, the report on them, cross-play evaluation and multi-process collection."""
+"""Sweeps through Hydra's launchers, the report on them, cross-play evaluation, multi-process collection."""
 
 from __future__ import annotations
 
@@ -24,8 +24,16 @@ ROOT = Path(__file__).resolve().parents[1]
 def sweep(tmp_path: Path, launcher: str) -> Path:
     out = tmp_path / launcher
     command = [
-        sys.executable, "-m", "marl_sp.train", "-m", "experiment=smoke", "selfplay=none,max_reward", "seed=0,1",
-        f"hydra/launcher={launcher}", "torch_threads=1", f"hydra.sweep.dir={out}",
+        sys.executable,
+        "-m",
+        "marl_sp.train",
+        "-m",
+        "experiment=smoke",
+        "selfplay=none,max_reward",
+        "seed=0,1",
+        f"hydra/launcher={launcher}",
+        "torch_threads=1",
+        f"hydra.sweep.dir={out}",
     ]
     env = {**os.environ, "WANDB_MODE": "offline"}
     result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
@@ -62,7 +70,14 @@ def test_cross_play_diagonal_equals_each_runs_own_match(tmp_path):
     runs = []
     for seed in (0, 1):
         run_dir = tmp_path / f"run{seed}"
-        command = [sys.executable, "-m", "marl_sp.train", "experiment=smoke", f"seed={seed}", f"hydra.run.dir={run_dir}"]
+        command = [
+            sys.executable,
+            "-m",
+            "marl_sp.train",
+            "experiment=smoke",
+            f"seed={seed}",
+            f"hydra.run.dir={run_dir}",
+        ]
         result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
         assert result.returncode == 0, result.stderr[-3000:]
         runs.append(run_dir)
@@ -70,17 +85,32 @@ def test_cross_play_diagonal_equals_each_runs_own_match(tmp_path):
     policies = [load_policies(r, env) for r in runs]
     predators = {f"run{i}": p["predator"] for i, p in enumerate(policies)}
     prey = {f"run{i}": p["prey"] for i, p in enumerate(policies)}
-    matrix = {(r["predators"], r["prey"]): r for r in cross_play(env, predators, prey, episodes_per_world=1,
-                                                                 seed=7, name="adversarial_pursuit")}
+    matrix = {
+        (r["predators"], r["prey"]): r
+        for r in cross_play(env, predators, prey, episodes_per_world=1, seed=7, name="adversarial_pursuit")
+    }
     for i, own in enumerate(policies):
         torch.manual_seed(7)
         env.set_seed(7)
         records = play(env, own, "adversarial_pursuit")
         assert matrix[f"run{i}", f"run{i}"]["per_episode_hits"] == [r["predator/hits"] for r in records]
-        assert matrix[f"run{i}", f"run{i}"]["hits_mean"] == pytest.approx(np.mean([r["predator/hits"] for r in records]))
+        assert matrix[f"run{i}", f"run{i}"]["hits_mean"] == pytest.approx(
+            np.mean([r["predator/hits"] for r in records])
+        )
     # the whole CLI: matrix, ratings, heatmap and a rendered episode
-    written = evaluate_main([str(tmp_path), "--episodes", "1", "--worlds", "2", "--out", str(tmp_path / "eval"),
-                             "--gif", str(runs[0])])
+    written = evaluate_main(
+        [
+            str(tmp_path),
+            "--episodes",
+            "1",
+            "--worlds",
+            "2",
+            "--out",
+            str(tmp_path / "eval"),
+            "--gif",
+            str(runs[0]),
+        ]
+    )
     names = {p.name for p in written}
     assert names == {"crossplay.csv", "ratings.csv", "crossplay.md", "crossplay.png", "episode.gif"}
     table = list(csv.DictReader((tmp_path / "eval" / "crossplay.csv").open()))

@@ -182,7 +182,10 @@ def test_menagerie_snapshots_are_the_parameters_that_collected_and_survive_resum
     train(cfg, tmp_path)
     actors = {1: safe_load(tmp_path / "checkpoints" / "last.pt")["learners"]["predator"]["actor"]}
     for iteration in (2, 3):  # each a resumed run: the menagerie must come back from disk intact
-        train(cfg, tmp_path, resume_overrides=[f"total_env_steps={200 * iteration}"])
+        more = f"total_env_steps={200 * iteration}"
+        train(
+            make_cfg(*TINY, "selfplay=naive", "selfplay.size=5", "checkpoint_every=1", more), tmp_path, [more]
+        )
         actors[iteration] = safe_load(tmp_path / "checkpoints" / "last.pt")["learners"]["predator"]["actor"]
     saved = safe_load(tmp_path / "checkpoints" / "last.pt")["selfplay"]["predator"]["menagerie"]
     menagerie = Menagerie(5, tmp_path / "menagerie" / "predator")
@@ -194,3 +197,23 @@ def test_menagerie_snapshots_are_the_parameters_that_collected_and_survive_resum
         for key, value in actors[iteration - 1].items():
             assert torch.equal(params[key], value), f"snapshot of iteration {iteration}: {key}"
     assert all(m.reward == m.reward for m in menagerie.members[1:]), "admitted snapshots carry their reward"
+
+
+def test_a_draw_evicted_before_the_checkpoint_still_plays_after_resume(tmp_path):
+    role = Role("opponents", frozen_share=0.5, resample_every=100)
+    env, learners, actor, sp, batches = setup(role, tmp_path)
+    sp.start(iteration=0)  # draws the initial policy (id 0), which stays the draw for 100 iterations
+    drawn = sp.sampled.params.clone()
+    for iteration in range(1, 6):  # fifo-like max_reward admissions push id 0 out of the size-4 menagerie
+        batch = next(batches)
+        sp.after_collection(iteration, batch)
+        learners["predator"].update(batch)
+    assert sp.sampled.id == 0 and 0 not in [m.id for m in sp.menagerie]
+    state = sp.state_dict()
+    sp.menagerie.collect_garbage(keep=sp.kept_snapshots())  # what a checkpoint does
+
+    _, _, actor2, sp2, _ = setup(role, tmp_path)
+    sp2.load_state_dict(state)
+    assert sp2.sampled.id == 0 and (sp2.sampled.params == drawn).all()
+    assert (TensorDict.from_module(actor2.frozen_actor).data == drawn).all()
+    assert torch.equal(actor2.frozen, state["frozen"])

@@ -171,3 +171,22 @@ def test_menagerie_round_trips_through_its_folder(tmp_path):
     assert [m.meta() for m in restored] == [m.meta() for m in menagerie]
     for a, b in zip(restored, menagerie, strict=True):
         assert (a.params == b.params).all()
+
+
+def test_resumed_menagerie_drops_snapshots_a_killed_run_wrote_after_its_checkpoint(tmp_path):
+    menagerie = Menagerie(4, tmp_path)
+    for i in range(2):
+        menagerie.add(make_snapshot(menagerie, float(i), i))
+    checkpointed = menagerie.state_dict()
+    menagerie.add(make_snapshot(menagerie, 9.0, 2))  # written after the checkpoint, then the run dies
+    assert (tmp_path / "snapshot_000002").exists()
+
+    resumed = Menagerie(4, tmp_path)
+    resumed.load_state_dict(checkpointed)
+    assert not (tmp_path / "snapshot_000002").exists()
+    again = make_snapshot(resumed, 5.0, 2)  # the resumed run takes id 2 with other parameters
+    assert again.id == 2
+    resumed.add(again)
+    reloaded = Menagerie(4, tmp_path)
+    reloaded.load_state_dict(resumed.state_dict())
+    assert (reloaded.get(2).params == again.params).all()

@@ -240,7 +240,7 @@ def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(make_cfg, tmp
 
     monkeypatch.setattr(RLlibClipPPOLoss, "forward", poisoned)
     with pytest.raises(FloatingPointError, match="non-finite PPO loss"):
-        train(make_cfg(*TINY), tmp_path, resume_overrides=["total_env_steps=800"])
+        train(make_cfg(*TINY, "total_env_steps=800"), tmp_path, resume_overrides=["total_env_steps=800"])
     assert checkpoint.read_bytes() == good
 
 

@@ -48,21 +48,13 @@ class EpisodeStats:
         attack = AttackCounter(penalty=tag_penalty) if name == "adversarial_pursuit" else None
         return cls(groups, env.batch_size.numel() or 1, attack)
 
-    def state_dict(self) -> dict[str, torch.Tensor]:
-        return {
-            **{f"returns.{g}": r.clone() for g, r in self._returns.items()},
-            "attacks": self._attacks.clone(),
-        }
-
-    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        for g in self._returns:
-            self._returns[g] = state[f"returns.{g}"].clone()
-        self._attacks = state["attacks"].clone()
-
     def update(self, batch: TensorDictBase) -> list[dict[str, float]]:
         if batch.ndim == 1:
             batch = batch.unsqueeze(0)
-        batch = batch.to("cpu")
+        keys = [("next", "done"), *[("next", g, "reward") for g in self.groups]]
+        if self.attack:
+            keys += [(self.attack.group, "action"), (self.attack.group, "mask")]
+        batch = batch.select(*keys, strict=False).to("cpu")  # not the observations
         done = batch.get(("next", "done")).reshape(self.num_envs, -1)
         rewards = {g: batch.get(("next", g, "reward")).squeeze(-1).double() for g in self.groups}
         attacks = self._attack_counts(batch) if self.attack else None

@@ -93,12 +93,19 @@ class Menagerie:
 
     def _write(self, snapshot: Snapshot) -> None:
         final = self._folder(snapshot.id)
-        if final.exists():
-            return
         tmp = final.with_name(final.name + ".tmp")
         shutil.rmtree(tmp, ignore_errors=True)
         snapshot.params.memmap(tmp)
+        # A folder of this id can only be a leftover of a killed run that got past its checkpoint:
+        # the resumed run re-creates the id with new parameters, which must win.
+        shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
+
+    def read(self, meta: dict[str, Any]) -> Snapshot:
+        """A snapshot from its folder and metadata (as ``Snapshot.meta`` gives it)."""
+        params = TensorDict.load_memmap(self._folder(meta["id"])).clone().lock_()
+        reward = math.nan if meta["reward"] is None else float(meta["reward"])
+        return Snapshot(meta["id"], meta["iteration"], reward, params, dict(meta["ratings"]))
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -107,18 +114,17 @@ class Menagerie:
             "members": [m.meta() for m in self.members],
         }
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore the members a checkpoint lists, reading their parameters from the snapshot folders."""
+    def load_state_dict(self, state: dict[str, Any], keep: set[int] | None = None) -> None:
+        """Restore the members a checkpoint lists, reading their parameters from the snapshot folders.
+
+        Folders of snapshots taken after that checkpoint (by a run killed later) are deleted; ``keep``
+        names others still needed.
+        """
         if self.directory is None:
             raise RuntimeError("this menagerie has no directory to load snapshots from")
         self.capacity, self.next_id = int(state["capacity"]), int(state["next_id"])
-        self.members = []
-        for meta in state["members"]:
-            params = TensorDict.load_memmap(self._folder(meta["id"])).clone().lock_()
-            reward = math.nan if meta["reward"] is None else float(meta["reward"])
-            self.members.append(
-                Snapshot(meta["id"], meta["iteration"], reward, params, dict(meta["ratings"]))
-            )
+        self.members = [self.read(meta) for meta in state["members"]]
+        self.collect_garbage(keep)
 
     def collect_garbage(self, keep: set[int] | None = None) -> None:
         """Delete snapshot folders that neither the members nor ``keep`` (a checkpoint's) refer to."""

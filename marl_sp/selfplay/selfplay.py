@@ -21,6 +21,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -84,19 +85,21 @@ class SelfPlayActor(TensorDictModuleBase):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         g = self.group
         obs = td.get((g, "observation"))
-        agents = obs.shape[:-3]
+        agents = td.get(g).batch_size  # [..., n_agents], whatever the observation's shape
         if self.frozen is None or not self.frozen.any():
             td = self.current(td)
             td.set((g, "frozen"), torch.zeros(agents, dtype=torch.bool, device=obs.device))
             return td
         frozen = self.frozen.to(obs.device).expand(agents)
-        flat_obs, flat_frozen = obs.reshape(-1, *obs.shape[-3:]), frozen.reshape(-1)
+        flat_obs, flat_frozen = obs.reshape(agents.numel(), *obs.shape[len(agents) :]), frozen.reshape(-1)
         mine, theirs = (~flat_frozen).nonzero().squeeze(1), flat_frozen.nonzero().squeeze(1)
         current_net, frozen_net = self.current.module[0].module, self.frozen_actor.module[0].module
         with torch.no_grad():
             frozen_logits = frozen_net(flat_obs[theirs])
         own_logits = current_net(flat_obs[mine])
-        logits = torch.empty(flat_obs.shape[0], own_logits.shape[-1], dtype=own_logits.dtype, device=obs.device)
+        logits = torch.empty(
+            flat_obs.shape[0], own_logits.shape[-1], dtype=own_logits.dtype, device=obs.device
+        )
         logits[mine], logits[theirs] = own_logits, frozen_logits
         td.set((g, "logits"), logits.reshape(*agents, -1))
         td = self.current.module[1](td)  # sample actions and their log-probabilities from the logits
@@ -235,7 +238,7 @@ class SelfPlay:
     def state_dict(self) -> dict[str, Any]:
         return {
             "menagerie": self.menagerie.state_dict(),
-            "sampled": None if self.sampled is None else self.sampled.id,
+            "sampled": None if self.sampled is None else self.sampled.meta(),
             "frozen": self.actor.frozen,
             "restarted_from": self.restarted_from,
             "rewards": list(self.rewards),
@@ -243,32 +246,39 @@ class SelfPlay:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.menagerie.load_state_dict(state["menagerie"])
-        self.sampled = None if state["sampled"] is None else self.menagerie_or_none(state["sampled"])
-        if self.sampled is not None and self.role.name != "restart":
-            self.actor.load_snapshot(self.sampled)
+        sampled = state["sampled"]
+        self.menagerie.load_state_dict(state["menagerie"], keep={sampled["id"]} if sampled else None)
+        self.sampled = None
+        if sampled is not None:
+            members = {m.id: m for m in self.menagerie}
+            # a draw evicted since it was drawn still plays until the next draw: read it from its folder
+            self.sampled = members.get(sampled["id"]) or self.menagerie.read(sampled)
+            if self.role.name != "restart":
+                self.actor.load_snapshot(self.sampled)
         self.actor.frozen = state["frozen"]
         self.restarted_from = state["restarted_from"]
         self.rewards.extend(state["rewards"])
         self.generator.set_state(state["generator"])
 
-    def menagerie_or_none(self, snapshot_id: int) -> Snapshot | None:
-        try:
-            return self.menagerie.get(snapshot_id)
-        except KeyError:  # evicted since it was drawn; it still plays until the next draw
-            return None
+    def kept_snapshots(self) -> set[int]:
+        """Snapshot folders to keep besides the members': the draw that is playing."""
+        return {self.sampled.id} if self.sampled is not None else set()
 
     def truncate_log_after(self, iteration: int) -> None:
-        """Drop events past a checkpoint, so that a resumed run's log has each decision once."""
+        """Drop this group's events past a checkpoint, so that a resumed run logs each decision once."""
         if not self.log_path.exists():
             return
-        lines = self.log_path.read_text().splitlines()
-        kept = [
-            ln
-            for ln in lines
-            if json.loads(ln)["iteration"] <= iteration or json.loads(ln)["group"] != self.group
-        ]
-        self.log_path.write_text("".join(ln + "\n" for ln in kept))
+        kept = []
+        for line in self.log_path.read_text().splitlines():
+            try:
+                event = json.loads(line)
+            except json.JSONDecodeError:  # a line torn by the kill
+                continue
+            if event["group"] != self.group or event["iteration"] <= iteration:
+                kept.append(line)
+        tmp = self.log_path.with_suffix(".jsonl.tmp")
+        tmp.write_text("".join(line + "\n" for line in kept))
+        os.replace(tmp, self.log_path)
 
 
 def make_selfplay(
@@ -277,7 +287,7 @@ def make_selfplay(
     actors: dict[str, TensorDictModuleBase],
     *,
     num_envs: int,
-    episode_length: int,
+    episode_length: int | None,
     run_dir: str | Path,
     seed: int,
 ) -> dict[str, SelfPlay]:
@@ -288,7 +298,8 @@ def make_selfplay(
     """
     from marl_sp.config import build
 
-    groups = list(cfg.get("groups") or [])
+    groups = cfg.get("groups") or []
+    groups = [groups] if isinstance(groups, str) else list(groups)
     if not groups:
         return {}
     unknown = [g for g in groups if g not in env.group_map]
@@ -296,26 +307,38 @@ def make_selfplay(
         raise ValueError(
             f"selfplay.groups {unknown} are not groups of this env; choices: {list(env.group_map)}"
         )
-    size = cfg.get("size")
-    if not isinstance(size, int) or size < 1:
-        raise ValueError(f"selfplay.size must be an integer >= 1 (the menagerie's capacity), got {size!r}")
+    window = cfg.get("reward_window", 1)
+    if not isinstance(window, int) or window < 1:
+        raise ValueError(f"selfplay.reward_window must be an integer >= 1, got {window!r}")
+    if not episode_length:
+        raise ValueError(
+            "self-play needs the env's episode length (env.max_cycles) to measure a policy's reward"
+        )
+    role = build(cfg.role)
     out = {}
     for i, group in enumerate(groups):
+        n_agents = len(env.group_map[group])
+        if role.name == "teammates" and n_agents < 2:
+            raise ValueError(f"selfplay/role=teammates needs a group of 2+ agents; {group!r} has {n_agents}")
+        if role.name == "opponents" and num_envs < 2:
+            raise ValueError(
+                "selfplay/role=opponents needs 2+ worlds per batch (frames_per_batch / rollout_fragment)"
+            )
         actor = SelfPlayActor(group, actors[group])
         actors[group] = actor
         out[group] = SelfPlay(
             group,
             actor,
-            size=size,
+            size=cfg.get("size"),
             gate=build(cfg.gate),
             sampler=build(cfg.sampler),
-            role=build(cfg.role),
+            role=role,
             num_envs=num_envs,
-            n_agents=len(env.group_map[group]),
+            n_agents=n_agents,
             episode_length=episode_length,
             directory=Path(run_dir) / "menagerie" / group,
             log_path=Path(run_dir) / "menagerie.jsonl",
-            reward_window=int(cfg.get("reward_window", 1)),
+            reward_window=window,
             seed=seed + 1000 * (i + 1),
         )
     return out
