@@ -96,10 +96,10 @@ def bench_ppo_rllib_iteration(device: str, fraction_steps: int) -> dict:
         steps = min(fraction_steps, per_epoch)
         order = torch.randperm(data.shape[0]).split(algo.minibatch_size)
         for index in order[:10]:  # warm-up
-            sgd_step(learner, data[index])
+            learner.sgd_step(data[index])
         t0 = time.perf_counter()
         for index in order[:steps]:
-            sgd_step(learner, data[index])
+            learner.sgd_step(data[index])
         per_step = (time.perf_counter() - t0) / steps
         sgd_s = per_step * per_epoch * algo.num_epochs
         out["groups"][group] = {
@@ -115,14 +115,6 @@ def bench_ppo_rllib_iteration(device: str, fraction_steps: int) -> dict:
     return out
 
 
-def sgd_step(learner: GroupLearner, minibatch) -> None:
-    loss_td = learner.loss(minibatch)
-    loss = sum(v for k, v in loss_td.items() if k.startswith("loss_"))
-    learner.optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    learner.optimizer.step()
-
-
 def bench_minibatch_sizes(device: str, sizes=(128, 1024, 4096), seconds: float = 3.0) -> dict:
     env, algo, learners, collector = learners_and_batch("ppo_fast", device, frames=1000)
     batch = next(iter(collector))
@@ -132,10 +124,10 @@ def bench_minibatch_sizes(device: str, sizes=(128, 1024, 4096), seconds: float =
     out = {}
     for size in sizes:
         order = torch.randperm(data.shape[0]).split(size)
-        sgd_step(learner, data[order[0]])
+        learner.sgd_step(data[order[0]])
         steps, t0 = 0, time.perf_counter()
         while time.perf_counter() - t0 < seconds:
-            sgd_step(learner, data[order[steps % (len(order) - 1)]])
+            learner.sgd_step(data[order[steps % (len(order) - 1)]])
             steps += 1
         out[size] = steps * size / (time.perf_counter() - t0)
     collector.shutdown()

@@ -76,10 +76,9 @@ def find_runs(paths: list[str | Path]) -> list[Run]:
             label = f"{scheme}{'/' + role if role and role != 'teammates' else ''} s{config['seed']}"
             runs.append(Run(run, label, config))
     labels = [r.label for r in runs]
-    for i, run in enumerate(runs):  # same scheme and seed from two sweeps: tell them apart
+    for run in runs:  # same scheme and seed from two sweeps: tell them apart
         if labels.count(run.label) > 1:
             run.label = f"{run.label} ({run.path.name})"
-        runs[i] = run
     return runs
 
 

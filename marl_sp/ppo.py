@@ -79,6 +79,17 @@ class PPOSettings:
             )
 
 
+def current_policy_steps(group: TensorDictBase) -> torch.Tensor:
+    """Where a group's current policy acted: agents still in play (``mask``) that no frozen self-play
+    snapshot controlled (``frozen``)."""
+    steps = torch.ones(group.shape, dtype=torch.bool, device=group.device)
+    if "mask" in group.keys():
+        steps &= group.get("mask")
+    if "frozen" in group.keys():
+        steps &= ~group.get("frozen")
+    return steps
+
+
 class RLlibClipPPOLoss(ClipPPOLoss):
     """TorchRL's clipped PPO loss plus RLlib's KL penalty: ``kl_coeff * KL(old || new)``.
 
@@ -157,7 +168,6 @@ class GroupLearner:
         self.n_agents = len(env.group_map[group])
         algo.check_minibatch(group, self.n_agents)
         self.centralised = model.critic == "centralised"
-        self.has_mask = (group, "mask") in env.observation_spec.keys(True)
         self.actor = make_actor(env, group, model).to(device)
         self.critic = make_critic(env, group, model).to(device)
         self.loss = RLlibClipPPOLoss(
@@ -230,13 +240,7 @@ class GroupLearner:
 
     def train_mask(self, batch: TensorDictBase) -> torch.Tensor:
         """``[num_envs, T, n_agents]``: the transitions this group's current policy learns from."""
-        group = batch.get(self.group)
-        valid = torch.ones(group.shape, dtype=torch.bool, device=group.device)
-        if self.has_mask:
-            valid &= group.get("mask")
-        if "frozen" in group.keys():
-            valid &= ~group.get("frozen")
-        return valid
+        return current_policy_steps(batch.get(self.group))
 
     def training_view(self, batch: TensorDictBase) -> TensorDictBase:
         """The rows SGD samples from: agent transitions, or env steps for a centralised critic.
@@ -269,19 +273,7 @@ class GroupLearner:
         for epoch in range(self.algo.num_epochs):
             order = torch.randperm(rows, generator=generator, device="cpu").to(data.device)
             for index in order.split(size):
-                out = self.loss(data[index])
-                loss = sum(v for k, v in out.items() if k.startswith("loss_"))
-                if not torch.isfinite(loss):
-                    parts = ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in out.items())
-                    raise FloatingPointError(
-                        f"non-finite PPO loss ({float(loss.detach())}) for group {self.group!r} "
-                        f"(epoch {epoch}: {parts})"
-                    )
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                if self.algo.max_grad_norm:
-                    torch.nn.utils.clip_grad_norm_(self.parameters, self.algo.max_grad_norm)
-                self.optimizer.step()
+                out = self.sgd_step(data[index], epoch)
                 for k in (
                     "loss_objective",
                     "loss_critic",
@@ -304,6 +296,24 @@ class GroupLearner:
             stats["kl_coeff"] = float(self.loss.kl_coeff)
         stats["sgd_steps"] = float(count)
         return stats
+
+    def sgd_step(self, minibatch: TensorDictBase, epoch: int = 0) -> TensorDictBase:
+        """One gradient step on a minibatch; the loss module's outputs. A non-finite loss stops here,
+        before the optimizer touches the parameters."""
+        out = self.loss(minibatch)
+        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+        if not torch.isfinite(loss):
+            parts = ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in out.items())
+            raise FloatingPointError(
+                f"non-finite PPO loss ({float(loss.detach())}) for group {self.group!r} "
+                f"(epoch {epoch}: {parts})"
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.algo.max_grad_norm:
+            torch.nn.utils.clip_grad_norm_(self.parameters, self.algo.max_grad_norm)
+        self.optimizer.step()
+        return out
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:

@@ -31,6 +31,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from marl_sp.ppo import current_policy_steps
 from marl_sp.selfplay.gates import Gate
 from marl_sp.selfplay.menagerie import Menagerie, Snapshot
 from marl_sp.selfplay.samplers import Sampler
@@ -194,11 +195,8 @@ class SelfPlay:
         Measured as the mean reward per agent step times the episode length, so that it is the return
         of exactly the parameters that collected the batch even when episodes span several batches.
         """
-        group = batch.get(self.group)
         reward = batch.get(("next", self.group, "reward")).squeeze(-1)
-        mine = ~group.get("frozen") if "frozen" in group.keys() else torch.ones_like(reward, dtype=torch.bool)
-        if "mask" in group.keys():
-            mine = mine & group.get("mask")
+        mine = current_policy_steps(batch.get(self.group))
         steps = mine.sum()
         return float(reward[mine].sum() / steps * self.episode_length) if steps else math.nan
 
