@@ -1,19 +1,46 @@
-# marl_sp — every target sets up .venv itself on first use.
+# marl_sp — every target sets up .venv itself on first use, from the lock file (constraints.txt).
+SHELL := bash
 PY := .venv/bin/python
+PIP := $(PY) -m pip
 STAMP := .venv/.installed-stamp
-
-.PHONY: install run test bench lint format reproduce clean
+LOCK := constraints.txt
 REPRO_DIR ?= outputs/cpu_repro
+# TORCH=cpu installs torch from PyTorch's CPU wheel index (no CUDA libraries); the default is the plain
+# package index's build, which carries CUDA on Linux.
+TORCH ?= default
+TORCH_CPU_INDEX := https://download.pytorch.org/whl/cpu
+# pip prefers 2.13.0+cpu there over the plain 2.13.0: a local label sorts above the bare version.
+TORCH_FLAGS := $(if $(filter cpu,$(TORCH)),--extra-index-url $(TORCH_CPU_INDEX),)
+
+.PHONY: install lock check-lock run test bench lint format reproduce clean
 
 install: $(STAMP)
 
-# torch first, pinned: a bare torch requirement in a fresh venv would pull a multi-GB CUDA build.
-$(STAMP): pyproject.toml
+# Every package at the version in the lock. torch goes first: a bare torch requirement in a fresh venv
+# would pull a multi-GB CUDA build. The project is built without build isolation so that setuptools, too,
+# is the locked one.
+$(STAMP): pyproject.toml $(LOCK)
 	python3 -m venv .venv
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e ".[dev]"
+	$(PIP) install -q -c $(LOCK) pip setuptools
+	$(PIP) install -q -c $(LOCK) $(TORCH_FLAGS) torch
+	$(PIP) install -q -c $(LOCK) --no-build-isolation -e ".[dev]"
 	touch $(STAMP)
+
+# A fresh resolution of pyproject's ranges in a throw-away venv, frozen into the lock.
+lock:
+	@tmp=$$(mktemp -d) && trap 'rm -rf "$$tmp"' EXIT && \
+	python3 -m venv "$$tmp/venv" && \
+	"$$tmp/venv/bin/python" -m pip install -q --upgrade pip setuptools && \
+	"$$tmp/venv/bin/python" -m pip install -q $(TORCH_FLAGS) "torch==$$(grep -Po '^torch==\K.*' $(LOCK) || echo 2.13.0)" && \
+	"$$tmp/venv/bin/python" -m pip install -q -e ".[dev]" && \
+	{ echo "# The tested environment, every package at one version: 'make lock' regenerates it."; \
+	  "$$tmp/venv/bin/python" -m pip freeze --all --exclude-editable | sed -E 's/\+[A-Za-z0-9.]+$$//'; } > $(LOCK).new && \
+	mv $(LOCK).new $(LOCK) && echo "wrote $(LOCK): run 'make test-all' on a fresh venv, then commit both"
+
+# The venv holds exactly the lock's packages and versions (local labels such as +cpu aside).
+check-lock: install
+	diff <(grep -v '^#' $(LOCK)) <($(PIP) freeze --all --exclude-editable | sed -E 's/\+[A-Za-z0-9.]+$$//') \
+		&& echo "$(LOCK): the venv matches the lock"
 
 run: install  ## the main job: the paper's best scheme (max-reward self-play), map 45, about 5 minutes
 	$(PY) -m marl_sp.train selfplay=max_reward

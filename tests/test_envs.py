@@ -8,7 +8,8 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.envs.utils import check_env_specs
 
-from marl_sp.envs import MAGENT_ENVS, make_env, make_parallel_env
+from marl_sp.envs import MAGENT_ENVS, PETTINGZOO_ENVS, make_env, make_parallel_env
+from marl_sp.envs.pettingzoo import resolve_module
 from marl_sp.envs.stats import EpisodeStats, mean_records
 
 # Small maps keep every env fast; each still has agents of every group.
@@ -43,6 +44,28 @@ def test_native_backend_passes_check_env_specs(name):
 def test_pettingzoo_backend_passes_check_env_specs(name):
     kwargs = SMALL.get(name, {})
     check_env_specs(make_env(name, backend="pettingzoo", num_envs=2, **kwargs), seed=0)
+
+
+@pytest.mark.parametrize("name", sorted(PETTINGZOO_ENVS))
+def test_short_names_resolve_to_the_installed_module_and_build(name):
+    import importlib
+    import pkgutil
+
+    package, stem = PETTINGZOO_ENVS[name]
+    module = resolve_module(name)
+    installed = [m.name for m in pkgutil.iter_modules(importlib.import_module(package).__path__)]
+    versions = [int(m.rsplit("_v", 1)[1]) for m in installed if m.rsplit("_v", 1)[0] == stem]
+    assert module == f"{package}.{stem}_v{max(versions)}"
+    env = make_parallel_env(name)
+    env.reset(seed=0)
+    assert len(env.agents) > 1
+    env.close()
+
+
+def test_short_name_without_a_module_names_the_modules_that_exist(monkeypatch):
+    monkeypatch.setitem(PETTINGZOO_ENVS, "simple_gone", ("mpe2", "simple_gone"))
+    with pytest.raises(ValueError, match=r"no module simple_gone_vN; it has \[.*simple_tag_v\d+"):
+        make_parallel_env("simple_gone")
 
 
 def test_groups_follow_agent_name_prefixes():

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import importlib
+import pkgutil
+import re
 import warnings
 from typing import Any
 
@@ -12,19 +14,38 @@ from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
 from marl_sp.envs.magent import IMMORTAL_ENVS, MAGENT_ENVS, make_magent_parallel_env
 
-#: Non-MAgent PettingZoo envs known by a short name (any module path works too).
-PETTINGZOO_ENVS: dict[str, str] = {
-    "simple_tag": "mpe2.simple_tag_v3",
-    "simple_adversary": "mpe2.simple_adversary_v3",
-    "simple_spread": "mpe2.simple_spread_v3",
+#: Non-MAgent PettingZoo envs known by a short name: package and module stem (any module path works too).
+#: The version suffix is not pinned: packages bump it (mpe2 1.2 renamed ``simple_tag_v3`` to ``_v4``).
+PETTINGZOO_ENVS: dict[str, tuple[str, str]] = {
+    "simple_tag": ("mpe2", "simple_tag"),
+    "simple_adversary": ("mpe2", "simple_adversary"),
+    "simple_spread": ("mpe2", "simple_spread"),
 }
+
+
+def resolve_module(name: str) -> str:
+    """The module path of a short-named env: the highest ``<stem>_vN`` its installed package provides."""
+    package_name, stem = PETTINGZOO_ENVS[name]
+    try:
+        package = importlib.import_module(package_name)
+    except ImportError as err:
+        raise ValueError(f"env {name!r} needs the package {package_name!r}: {err}") from err
+    modules = [m.name for m in pkgutil.iter_modules(package.__path__)]
+    versions = {int(m.group(1)): n for n in modules if (m := re.fullmatch(rf"{stem}_v(\d+)", n))}
+    if not versions:
+        envs = sorted(n for n in modules if re.fullmatch(r".+_v\d+", n))
+        raise ValueError(
+            f"env {name!r}: the installed {package_name} has no module {stem}_vN; it has {envs} "
+            f"(pass one as a module path, e.g. env.name={package_name}.{envs[0] if envs else '...'})"
+        )
+    return f"{package_name}.{versions[max(versions)]}"
 
 
 def make_parallel_env(name: str, **env_kwargs: Any):
     """A PettingZoo parallel env by short name (MAgent2 or MPE) or by module path (``pkg.module_v1``)."""
     if name in MAGENT_ENVS:
         return make_magent_parallel_env(name, **env_kwargs)
-    module_path = PETTINGZOO_ENVS.get(name, name)
+    module_path = resolve_module(name) if name in PETTINGZOO_ENVS else name
     if "." not in module_path:
         raise ValueError(
             f"Unknown env {name!r}; choices: {sorted(MAGENT_ENVS) + sorted(PETTINGZOO_ENVS)} "
