@@ -12,7 +12,7 @@ TORCH_CPU_INDEX := https://download.pytorch.org/whl/cpu
 # pip prefers 2.13.0+cpu there over the plain 2.13.0: a local label sorts above the bare version.
 TORCH_FLAGS := $(if $(filter cpu,$(TORCH)),--extra-index-url $(TORCH_CPU_INDEX),)
 
-.PHONY: install lock check-lock run test bench lint format reproduce clean
+.PHONY: install lock check-lock run test test-slow test-all bench lint format reproduce clean
 
 install: $(STAMP)
 
@@ -45,7 +45,13 @@ check-lock: install
 run: install  ## the main job: the paper's best scheme (max-reward self-play), map 45, about 5 minutes
 	$(PY) -m marl_sp.train selfplay=max_reward
 
-test: install
+test: install  ## the fast tests (slow ones: make test-slow; all: make test-all)
+	$(PY) -m pytest -m "not slow"
+
+test-slow: install
+	$(PY) -m pytest -m slow
+
+test-all: install
 	$(PY) -m pytest
 
 bench: install
