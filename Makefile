@@ -4,6 +4,7 @@ PY := .venv/bin/python
 PIP := $(PY) -m pip
 STAMP := .venv/.installed-stamp
 LOCK := constraints.txt
+EXTRAS := dev,ray
 REPRO_DIR ?= outputs/cpu_repro
 # TORCH=cpu installs torch from PyTorch's CPU wheel index (no CUDA libraries); the default is the plain
 # package index's build, which carries CUDA on Linux.
@@ -23,7 +24,7 @@ $(STAMP): pyproject.toml $(LOCK)
 	python3 -m venv .venv
 	$(PIP) install -q -c $(LOCK) pip setuptools
 	$(PIP) install -q -c $(LOCK) $(TORCH_FLAGS) torch
-	$(PIP) install -q -c $(LOCK) --no-build-isolation -e ".[dev]"
+	$(PIP) install -q -c $(LOCK) --no-build-isolation -e ".[$(EXTRAS)]"
 	touch $(STAMP)
 
 # A fresh resolution of pyproject's ranges in a throw-away venv, frozen into the lock.
@@ -32,7 +33,7 @@ lock:
 	python3 -m venv "$$tmp/venv" && \
 	"$$tmp/venv/bin/python" -m pip install -q --upgrade pip setuptools && \
 	"$$tmp/venv/bin/python" -m pip install -q $(TORCH_FLAGS) "torch==$$(grep -Po '^torch==\K.*' $(LOCK) || echo 2.13.0)" && \
-	"$$tmp/venv/bin/python" -m pip install -q -e ".[dev]" && \
+	"$$tmp/venv/bin/python" -m pip install -q -e ".[$(EXTRAS)]" && \
 	{ echo "# The tested environment, every package at one version: 'make lock' regenerates it."; \
 	  "$$tmp/venv/bin/python" -m pip freeze --all --exclude-editable | sed -E 's/\+[A-Za-z0-9.]+$$//'; } > $(LOCK).new && \
 	mv $(LOCK).new $(LOCK) && echo "wrote $(LOCK): run 'make test-all' on a fresh venv, then commit both"

@@ -35,7 +35,7 @@ def sweep(tmp_path: Path, launcher: str) -> Path:
         "torch_threads=1",
         f"hydra.sweep.dir={out}",
     ]
-    env = {**os.environ, "WANDB_MODE": "offline"}
+    env = {**os.environ, "WANDB_MODE": "offline", "RAY_USAGE_STATS_ENABLED": "0"}
     result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
     assert result.returncode == 0, result.stderr[-3000:]
     return out
@@ -46,7 +46,8 @@ def final_values(run_dir: Path, metric: str) -> float:
     return [float(r[metric]) for r in rows if r.get(metric)][-1]
 
 
-@pytest.mark.parametrize("launcher", ["local", "submitit_local"])
+@pytest.mark.slow
+@pytest.mark.parametrize("launcher", ["local", "submitit_local", "ray"])
 def test_a_2x2_sweep_runs_through_the_launcher_and_reports(tmp_path, launcher):
     sweep_dir = sweep(tmp_path, launcher)
     jobs = sorted(p for p in sweep_dir.iterdir() if (p / "metrics.csv").exists())
@@ -66,6 +67,7 @@ def test_a_2x2_sweep_runs_through_the_launcher_and_reports(tmp_path, launcher):
             assert row["final_std"] == pytest.approx(np.std(finals))
 
 
+@pytest.mark.slow
 def test_cross_play_diagonal_equals_each_runs_own_match(tmp_path):
     runs = []
     for seed in (0, 1):

@@ -35,6 +35,7 @@ def read_rows(run_dir: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_predators_learn_to_hunt_on_map_20(make_cfg, tmp_path):
     # 80,000 env steps of ppo_fast, then seeded evaluation episodes of the final policies.
     cfg = make_cfg(
@@ -175,6 +176,7 @@ def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_loses_and_repeats_no_iteration(tmp_path):
     run_dir = tmp_path / "run"
     args = [
