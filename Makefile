@@ -13,9 +13,12 @@ TORCH_CPU_INDEX := https://download.pytorch.org/whl/cpu
 # pip prefers 2.13.0+cpu there over the plain 2.13.0: a local label sorts above the bare version.
 TORCH_FLAGS := $(if $(filter cpu,$(TORCH)),--extra-index-url $(TORCH_CPU_INDEX),)
 
-.PHONY: install lock check-lock run test test-slow test-all bench lint format reproduce clean
+.PHONY: help install lock check-lock run test test-slow test-all bench lint format reproduce clean
 
-install: $(STAMP)
+help:  ## this list
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F ':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
+
+install: $(STAMP)  ## set up .venv from the lock (TORCH=cpu: torch from PyTorch's CPU index)
 
 # Every package at the version in the lock. torch goes first: a bare torch requirement in a fresh venv
 # would pull a multi-GB CUDA build. The project is built without build isolation so that setuptools, too,
@@ -28,7 +31,7 @@ $(STAMP): pyproject.toml $(LOCK)
 	touch $(STAMP)
 
 # A fresh resolution of pyproject's ranges in a throw-away venv, frozen into the lock.
-lock:
+lock:  ## re-resolve pyproject's ranges in a throw-away venv and rewrite the lock
 	@tmp=$$(mktemp -d) && trap 'rm -rf "$$tmp"' EXIT && \
 	python3 -m venv "$$tmp/venv" && \
 	"$$tmp/venv/bin/python" -m pip install -q --upgrade pip setuptools && \
@@ -39,41 +42,41 @@ lock:
 	mv $(LOCK).new $(LOCK) && echo "wrote $(LOCK): run 'make test-all' on a fresh venv, then commit both"
 
 # The venv holds exactly the lock's packages and versions (local labels such as +cpu aside).
-check-lock: install
+check-lock: install  ## confirm .venv holds exactly the lock's packages
 	diff <(grep -v '^#' $(LOCK)) <($(PIP) freeze --all --exclude-editable | sed -E 's/\+[A-Za-z0-9.]+$$//') \
 		&& echo "$(LOCK): the venv matches the lock"
 
-run: install  ## the main job: the paper's best scheme (max-reward self-play), map 45, about 5 minutes
+run: install  ## the main job: max-reward self-play on map 45, about 5-10 minutes on 2 cores
 	$(PY) -m marl_sp.train selfplay=max_reward
 
 test: install  ## the fast tests (slow ones: make test-slow; all: make test-all)
 	$(PY) -m pytest -m "not slow"
 
-test-slow: install
+test-slow: install  ## the slow tests: learning runs, sweeps, kill and resume
 	$(PY) -m pytest -m slow
 
-test-all: install
+test-all: install  ## every test
 	$(PY) -m pytest
 
-bench: install
+bench: install  ## speed of the env layer and the trainer, as ratios to baselines in the same run
 	$(PY) benchmarks/bench_env.py
 	$(PY) benchmarks/bench_train.py
 
 # The paper's comparison scaled to ~40 minutes on 2 cores, its report and cross-play, into docs/results.
-reproduce: install
+reproduce: install  ## the paper's comparison at CPU scale, into docs/results
 	$(PY) -m marl_sp.train -m experiment=cpu_repro hydra.sweep.dir=$(REPRO_DIR)
 	$(PY) -m marl_sp.report $(REPRO_DIR) --out docs/results
 	$(PY) -m marl_sp.evaluate $(REPRO_DIR) --episodes 2 --out docs/results/evaluation \
 		--gif "$(REPRO_DIR)/seed=0,selfplay=max_reward"
 	@echo "results: docs/results (fig2.png, fig3.png, summary.md) and docs/results/evaluation (cross-play)"
 
-lint: install
+lint: install  ## ruff check and format check
 	$(PY) -m ruff check marl_sp tests benchmarks
 	$(PY) -m ruff format --check marl_sp tests benchmarks
 
-format: install
+format: install  ## ruff fixes and formatting
 	$(PY) -m ruff check --fix marl_sp tests benchmarks
 	$(PY) -m ruff format marl_sp tests benchmarks
 
-clean:
+clean:  ## remove .venv and every run output
 	rm -rf .venv outputs multirun wandb .pytest_cache .ruff_cache

@@ -7,6 +7,7 @@ advantages standardised once per group batch, and one Adam optimizer.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import torch
@@ -260,60 +261,86 @@ class GroupLearner:
         return TensorDict({self.group: flat}, batch_size=flat.shape)
 
     # ------------------------------------------------------------------ update
+    #: The loss module's outputs averaged into the iteration's stats (those it produces).
+    LOGGED = ("loss_objective", "loss_critic", "loss_entropy", "loss_kl", "entropy", "clip_fraction", "kl")
+
     def update(self, batch: TensorDictBase, generator: torch.Generator | None = None) -> dict[str, float]:
-        """Several epochs of minibatch SGD on the prepared batch; the iteration's mean losses and stats."""
+        """Several epochs of minibatch SGD on the prepared batch; the iteration's mean losses and stats.
+
+        Nothing is read back to the host inside the loop (on a GPU each read is a sync): every step's
+        outputs stay on the device, stacked and averaged once at the end. A non-finite loss is caught
+        there too (or when a later step fails on what it left), and the update is undone, so the
+        parameters and optimizer state stay those of the iteration's start. (TorchRL's loss itself still
+        checks its analytic entropy for finiteness each step, one small read of its own.)
+        """
         stats = self.prepare(batch)
         data = self.training_view(batch)
         rows = data.shape[0]
         per_row = self.n_agents if self.centralised else 1
         size = max(1, self.algo.minibatch_size // per_row)
-        sums: dict[str, float] = {}
-        count = 0
-        last_epoch_kl, last_epoch_steps = 0.0, 0
-        for epoch in range(self.algo.num_epochs):
-            order = torch.randperm(rows, generator=generator, device="cpu").to(data.device)
-            for index in order.split(size):
-                out = self.sgd_step(data[index], epoch)
-                for k in (
-                    "loss_objective",
-                    "loss_critic",
-                    "loss_entropy",
-                    "loss_kl",
-                    "entropy",
-                    "clip_fraction",
-                ):
-                    if k in out.keys():
-                        sums[k] = sums.get(k, 0.0) + float(out.get(k).detach())
-                count += 1
-                if epoch == self.algo.num_epochs - 1:
-                    last_epoch_kl += float(out.get("kl"))
-                    last_epoch_steps += 1
-        stats.update({k: v / count for k, v in sums.items()})
-        mean_kl = last_epoch_kl / max(last_epoch_steps, 1)
+        backup = self._backup()
+        steps: list[TensorDictBase] = []
+        failure: RuntimeError | None = None
+        try:
+            for _ in range(self.algo.num_epochs):
+                order = torch.randperm(rows, generator=generator, device="cpu").to(data.device)
+                for index in order.split(size):
+                    steps.append(self.sgd_step(data[index]).select(*self.LOGGED, "loss", strict=False))
+        except RuntimeError as err:  # e.g. sampling from the NaN logits a non-finite step left behind
+            failure = err
+        outputs = torch.stack(steps) if steps else None  # [sgd steps]
+        finite = torch.isfinite(outputs.get("loss")) if steps else torch.ones(1, dtype=torch.bool)
+        if not bool(finite.all()):  # the one sync of the update
+            self._restore(backup)
+            bad = int((~finite).nonzero()[0])
+            epoch = bad // max(1, rows // size + bool(rows % size))
+            parts = ", ".join(f"{k}={float(v):.4g}" for k, v in outputs[bad].items())
+            raise FloatingPointError(
+                f"non-finite PPO loss for group {self.group!r} at SGD step {bad} (epoch {epoch}: {parts}); "
+                "the update was undone"
+            ) from failure
+        if failure is not None:
+            raise failure
+        keys = [k for k in self.LOGGED if k in outputs.keys() and k != "kl"]
+        last_epoch = len(steps) // self.algo.num_epochs
+        means = [outputs.get(k).float().mean() for k in keys]
+        means.append(outputs.get("kl")[-last_epoch:].float().mean())  # RLlib adapts on the last epoch's KL
+        *means, mean_kl = torch.stack(means).tolist()
+        stats.update(zip(keys, means, strict=True))
         stats["kl"] = mean_kl
         if self.algo.kl_coeff > 0:
             self.loss.update_kl_coeff(mean_kl)
             stats["kl_coeff"] = float(self.loss.kl_coeff)
-        stats["sgd_steps"] = float(count)
+        stats["sgd_steps"] = float(len(steps))
         return stats
 
-    def sgd_step(self, minibatch: TensorDictBase, epoch: int = 0) -> TensorDictBase:
-        """One gradient step on a minibatch; the loss module's outputs. A non-finite loss stops here,
-        before the optimizer touches the parameters."""
+    def sgd_step(self, minibatch: TensorDictBase) -> TensorDictBase:
+        """One gradient step on a minibatch; the loss module's outputs, with their sum as ``loss``.
+
+        It does not check the loss (that would read it back to the host every step): ``update`` does, once.
+        """
         out = self.loss(minibatch)
         loss = sum(v for k, v in out.items() if k.startswith("loss_"))
-        if not torch.isfinite(loss):
-            parts = ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in out.items())
-            raise FloatingPointError(
-                f"non-finite PPO loss ({float(loss.detach())}) for group {self.group!r} "
-                f"(epoch {epoch}: {parts})"
-            )
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.algo.max_grad_norm:
             torch.nn.utils.clip_grad_norm_(self.parameters, self.algo.max_grad_norm)
         self.optimizer.step()
-        return out
+        out.set("loss", loss.detach())
+        return out.detach()
+
+    def _backup(self) -> dict:
+        """The parameters and optimizer state, copied on the device (cheap next to an iteration's SGD)."""
+        return {
+            "parameters": [p.detach().clone() for p in self.parameters],
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+        }
+
+    def _restore(self, backup: dict) -> None:
+        with torch.no_grad():
+            for param, saved in zip(self.parameters, backup["parameters"], strict=True):
+                param.copy_(saved)
+        self.optimizer.load_state_dict(backup["optimizer"])
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict:

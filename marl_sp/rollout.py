@@ -10,6 +10,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig
 from tqdm import tqdm
 
+from marl_sp import CONF_DIR
 from marl_sp.envs.stats import EpisodeStats, mean_records
 
 
@@ -42,7 +43,7 @@ def random_rollout(env, name: str, steps: int, tag_penalty: float = -0.2, progre
     return summary
 
 
-@hydra.main(version_base=None, config_path="../conf", config_name="rollout")
+@hydra.main(version_base=None, config_path=CONF_DIR, config_name="rollout")
 def main(cfg: DictConfig) -> None:
     env = instantiate(cfg.env)
     summary = random_rollout(env, cfg.env.name, cfg.steps, cfg.env.get("tag_penalty", -0.2))

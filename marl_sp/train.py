@@ -19,6 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictSequential
 from tqdm import tqdm
 
+from marl_sp import CONF_DIR
 from marl_sp.checkpoint import LAST, atomic_save, rng_state, safe_load, set_rng_state
 from marl_sp.collect import BatchCollector
 from marl_sp.config import build, check_config, check_selfplay, resolve_train_groups, resumed_config
@@ -191,7 +192,7 @@ def _progress(row: dict) -> dict:
     return shown
 
 
-@hydra.main(version_base=None, config_path="../conf", config_name="config")
+@hydra.main(version_base=None, config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> None:
     run_dir = Path(cfg.resume) if cfg.resume else Path(HydraConfig.get().runtime.output_dir)
     overrides = None

@@ -246,6 +246,34 @@ def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(make_cfg, tmp
     assert checkpoint.read_bytes() == good
 
 
+def test_a_non_finite_sgd_step_undoes_the_whole_update(monkeypatch):
+    env = make_env("adversarial_pursuit", num_envs=2, map_size=20, max_cycles=40)
+    algo = PPOSettings(frames_per_batch=80, rollout_fragment=40, minibatch_size=40, num_epochs=2)
+    torch.manual_seed(0)
+    learner = GroupLearner(env, "predator", MLP(hidden=[16]), algo)
+    prey = GroupLearner(env, "prey", MLP(hidden=[8]), algo)
+    with torch.no_grad():
+        batch = env.rollout(40, TensorDictSequential(learner.actor, prey.actor))
+    learner.update(batch.clone())  # a healthy update first, so Adam has moments to keep
+    before = {k: v.clone() for k, v in learner.state_dict()["actor"].items()}
+    steps_before = [s["step"].clone() for s in learner.optimizer.state.values()]
+    original, calls = RLlibClipPPOLoss.forward, []
+
+    def poisoned_third_step(self, td):
+        out = original(self, td)
+        calls.append(1)
+        if len(calls) == 3:
+            out.set("loss_critic", out.get("loss_critic") * float("inf"))
+        return out
+
+    monkeypatch.setattr(RLlibClipPPOLoss, "forward", poisoned_third_step)
+    with pytest.raises(FloatingPointError, match=r"group 'predator' at SGD step 2 .*loss_critic=inf"):
+        learner.update(batch.clone())
+    for key, value in learner.state_dict()["actor"].items():
+        assert torch.equal(value, before[key]), key
+    assert [s["step"] for s in learner.optimizer.state.values()] == steps_before
+
+
 @pytest.mark.parametrize(
     "overrides, message",
     [
