@@ -305,3 +305,16 @@ def test_wandb_logger_runs_offline_without_a_network(make_cfg, tmp_path, monkeyp
     runs = list((tmp_path / "wandb").glob("offline-run-*"))
     assert len(runs) == 1 and any(runs[0].glob("*.wandb"))
     assert safe_load(tmp_path / "checkpoints" / "last.pt")["wandb_id"]
+
+
+def test_wandb_groups_tell_env_map_algo_scheme_role_and_size_apart(make_cfg):
+    def group(*overrides):
+        return make_cfg("logger=wandb", *overrides).logger.group
+
+    assert group("selfplay=max_reward") == "adversarial_pursuit-map45-ppo_fast-max_reward-teammates-size10"
+    assert group("selfplay=none", "env.map_size=20", "algo=ppo_rllib") == (
+        "adversarial_pursuit-map20-ppo_rllib-none-none-size0"
+    )
+    assert group("selfplay=naive", "selfplay/role=restart", "selfplay.size=5") == (
+        "adversarial_pursuit-map45-ppo_fast-naive-restart-size5"
+    )

@@ -3,7 +3,8 @@ _target_: marl_sp.loggers.WandbLogger
 project: marl_sp
 entity: null
 mode: offline
-group: ${env.name}-${selfplay.name}-size${oc.select:selfplay.size,0}   # one group per scheme and size
+# One group per setting compared on a dashboard: env, map, algo, scheme, role and menagerie size.
+group: ${env.name}-map${oc.select:env.map_size,none}-${algo.name}-${selfplay.name}-${oc.select:selfplay.role.name,none}-size${oc.select:selfplay.size,0}
 job_type: ${algo.name}
 name: ${selfplay.name}-size${oc.select:selfplay.size,0}-s${seed}  # one run per seed
 tags: [ "${env.name}", "${algo.name}", "${selfplay.name}" ]
