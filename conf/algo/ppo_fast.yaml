@@ -9,7 +9,7 @@ lr: 1.0e-3
 gamma: 0.99
 lmbda: 0.95
 clip_epsilon: 0.2
-entropy_coeff: 0.05         # lower values let the predators collapse into never attacking (NOTES.md)
+entropy_coeff: 0.05         # lower values let the predators collapse into never attacking (docs/findings.md)
 critic_coeff: 1.0
 loss_critic_type: l2
 value_clip: null
