@@ -1,23 +1,253 @@
-"""Start-up checks of a run's configuration: fail before any work, naming the bad value and the choices."""
+"""Start-up checks of a run's configuration: fail before any work, naming the key, the value and what is
+allowed; and the one way objects are built from a configuration (``build``).
+
+Every key has a type: the top-level keys' from ``RunSettings``, a group's from the signature of the
+class or function its ``_target_`` names (``PPOSettings``, ``MLP``, ``Role``, the gates, the samplers,
+``make_env`` and, for MAgent2 envs, the env's own keywords and their defaults). Ranges are checked by the
+classes themselves when they are built (their ``__post_init__``/``__init__``) and here for what no class
+owns. A stored configuration (a checkpoint's, on resume and in evaluate) is data: ``check_targets``
+allows only ``_target_``s among this project's own classes, so nothing it names runs.
+"""
 
 from __future__ import annotations
+
+import inspect
+import math
+import types
+import typing
+from dataclasses import dataclass, fields
+from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+#: Where a ``_target_`` may point: the project's own classes, and its env factory.
+TARGET_PREFIX = "marl_sp."
+TARGET_FUNCTIONS = ("marl_sp.envs.make_env",)
+#: Hydra's instantiation keys besides ``_target_``; their contents are checked like any other.
+HYDRA_KEYS = ("_args_", "_partial_", "_convert_", "_recursive_")
+DEVICE_TYPES = ("cpu", "cuda")
+
+
+@dataclass
+class RunSettings:
+    """The top-level keys of ``conf/config.yaml`` (the groups aside), with their types and ranges."""
+
+    seed: int = 0
+    device: str = "cpu"
+    total_env_steps: int = 60000
+    train_groups: list[str] | str | None = None
+    resume: str | None = None
+    checkpoint_every: int = 5
+    progress: bool = True
+    torch_threads: int | None = None
+    collector: dict | None = None
+
+    def __post_init__(self) -> None:
+        _at_least("seed", self.seed, 0)
+        if self.seed > 2**31 - 1:
+            raise ValueError(f"seed={self.seed}: must lie in [0, {2**31 - 1}]")
+        _at_least("total_env_steps", self.total_env_steps, 1)
+        _at_least("checkpoint_every", self.checkpoint_every, 1)
+        if self.torch_threads is not None:
+            _at_least("torch_threads", self.torch_threads, 1, "(or null: torch's default)")
+        try:
+            device = torch.device(self.device)
+        except RuntimeError:
+            device = None
+        if device is None or device.type not in DEVICE_TYPES:
+            raise ValueError(f"device={self.device!r}: must be cpu or cuda[:N]")
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device={self.device!r}: CUDA is not available here; use device=cpu")
+        if self.train_groups is not None:
+            groups = [self.train_groups] if isinstance(self.train_groups, str) else list(self.train_groups)
+            if not groups:
+                raise ValueError("train_groups=[]: must name at least one group (or null: all groups)")
+            if len(set(groups)) < len(groups):
+                raise ValueError(f"train_groups={groups}: must name each group once")
+        workers = (self.collector or {}).get("num_workers", 1)
+        check_value("collector.num_workers", workers, int)
+        _at_least("collector.num_workers", workers, 1)
+
 
 def check_config(cfg: DictConfig) -> None:
-    """Checks that no single config group can make by itself (they validate their own fields)."""
-    if not isinstance(cfg.total_env_steps, int) or cfg.total_env_steps < 1:
-        raise ValueError(f"total_env_steps must be a positive integer, got {cfg.total_env_steps!r}")
-    if not isinstance(cfg.checkpoint_every, int) or cfg.checkpoint_every < 1:
-        raise ValueError(f"checkpoint_every must be a positive integer, got {cfg.checkpoint_every!r}")
+    """Types and ranges of every key, and the targets of every group, before anything is built."""
+    check_targets(cfg)
+    top = {f.name: cfg.get(f.name) for f in fields(RunSettings)}
+    top["collector"] = OmegaConf.to_container(cfg.collector) if cfg.get("collector") is not None else None
+    check_node(top, RunSettings, "")
+    RunSettings(**top)
+    for group in ("algo", "model", "logger"):
+        if cfg.get(group) is not None and cfg[group].get("_target_"):
+            check_node(cfg[group], _target(cfg[group]), f"{group}.")
+    check_env(cfg.env)
+    check_selfplay_config(cfg.selfplay)
+
+
+def check_env(env: DictConfig) -> None:
+    """The env group: ``make_env``'s keys, and for a MAgent2 env its own keywords, their types from the
+    env's defaults, the episode length and the smallest map its agents fit on."""
+    from marl_sp.envs import make_env
+    from marl_sp.envs.magent import MAGENT_ENVS, MIN_MAP_SIZE, magent_defaults
+
+    check_node(env, make_env, "env.")
+    if env.get("max_cycles") is not None:
+        check_value("env.max_cycles", env.max_cycles, int)
+        _at_least("env.max_cycles", env.max_cycles, 1)
+    if env.get("backend", "magent") != "magent" or env.get("name") not in MAGENT_ENVS:
+        return  # make_env names what is wrong with other envs
+    defaults = magent_defaults(env.name)
+    for key, value in env.items():
+        default = defaults.get(key)
+        if default is not None:
+            check_value(f"env.{key}", value, type(default))
+    if env.get("map_size") is not None and env.name in MIN_MAP_SIZE:
+        smallest = MIN_MAP_SIZE[env.name]
+        _at_least("env.map_size", env.map_size, smallest, f"(the smallest map {env.name}'s agents fit on)")
+
+
+def check_selfplay_config(sp: DictConfig) -> None:
+    """The self-play scheme: its groups, sizes and the gate, sampler and role it names."""
+    check_value("selfplay.name", sp.get("name"), str)
+    groups = sp.get("groups") or []
+    check_value("selfplay.groups", groups, list[str] | str)
+    groups = [groups] if isinstance(groups, str) else list(groups)
+    if sp.name != "none" and not groups:
+        raise ValueError(
+            f"selfplay.groups=[] under selfplay={sp.name}: must name at least one group that self-plays "
+            "(or use selfplay=none)"
+        )
+    if len(set(groups)) < len(groups):
+        raise ValueError(f"selfplay.groups={groups}: must name each group once")
+    if not groups:
+        return
+    for key in ("size", "reward_window"):
+        if sp.get(key) is not None:
+            check_value(f"selfplay.{key}", sp[key], int)
+            _at_least(f"selfplay.{key}", sp[key], 1)
+    for part in ("gate", "sampler", "role"):
+        if sp.get(part) is not None:
+            check_node(sp[part], _target(sp[part]), f"selfplay.{part}.")
+
+
+# ---------------------------------------------------------------- types
+
+
+def check_node(node: Any, target: Any, prefix: str) -> None:
+    """Each key of a config node against the type its target takes for it (annotation, else default)."""
     try:
-        device = torch.device(cfg.device)
-    except RuntimeError as err:
-        raise ValueError(f"device {cfg.device!r} is not a torch device (e.g. cpu, cuda, cuda:1)") from err
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {cfg.device!r} asked for, but CUDA is not available here; use device=cpu")
+        hints = typing.get_type_hints(target)
+    except Exception:  # a target without resolvable annotations: its defaults still tell
+        hints = {}
+    try:
+        params = inspect.signature(target).parameters
+    except (TypeError, ValueError):
+        params = {}
+    for key, value in node.items():
+        if str(key).startswith("_"):
+            continue
+        expected = hints.get(key)
+        if expected is None and key in params:
+            default = params[key].default
+            expected = None if default in (inspect.Parameter.empty, None) else type(default)
+        if expected is not None:
+            check_value(f"{prefix}{key}", value, expected)
+
+
+def check_value(key: str, value: Any, expected: Any) -> None:
+    if not _matches(value, expected):
+        raise ValueError(f"{key}={value!r}: must be {_describe(expected)}")
+
+
+def _matches(value: Any, expected: Any) -> bool:
+    if OmegaConf.is_config(value):
+        value = OmegaConf.to_container(value, resolve=True)
+    origin = typing.get_origin(expected)
+    if origin in (typing.Union, types.UnionType):
+        return any(_matches(value, t) for t in typing.get_args(expected))
+    if expected is type(None):
+        return value is None
+    if expected is bool:
+        return isinstance(value, bool)
+    if expected is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if expected is float:
+        return isinstance(value, int | float) and not isinstance(value, bool) and not math.isnan(value)
+    if expected is str:
+        return isinstance(value, str)
+    if origin in (list, tuple) or expected in (list, tuple):
+        (item,) = typing.get_args(expected)[:1] or (Any,)
+        return isinstance(value, list | tuple) and all(_matches(v, item) for v in value)
+    if origin is dict or expected is dict:
+        return isinstance(value, dict)
+    return True  # types this config language cannot hold are the target's to check
+
+
+def _describe(expected: Any) -> str:
+    origin = typing.get_origin(expected)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(t) for t in typing.get_args(expected))
+    names = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+    if expected in names:
+        return names[expected]
+    if expected is type(None):
+        return "null"
+    if origin in (list, tuple) or expected in (list, tuple):
+        args = typing.get_args(expected)
+        return f"a list of {_describe(args[0])}s" if args else "a list"
+    if origin is dict or expected is dict:
+        return "a mapping"
+    return getattr(expected, "__name__", str(expected))
+
+
+def _at_least(key: str, value: Any, low: int, why: str = "") -> None:
+    if value < low:
+        raise ValueError(f"{key}={value!r}: must be >= {low}" + (f" {why}" if why else ""))
+
+
+# ---------------------------------------------------------------- targets
+
+
+def check_targets(node: Any, path: str = "") -> None:
+    """Every ``_target_`` in ``node``, at any depth (``_args_`` and nested nodes included), names one of
+    this project's classes or its env factory; anything else is an error naming the key."""
+    if OmegaConf.is_config(node):
+        node = OmegaConf.to_container(node, resolve=False)
+    if isinstance(node, dict):
+        target = node.get("_target_")
+        if target is not None and not _allowed_target(target):
+            key = f"{path}._target_" if path else "_target_"
+            raise ValueError(
+                f"{key}={target!r}: only this project's classes ({TARGET_PREFIX}...) and "
+                f"{list(TARGET_FUNCTIONS)} may be built from a configuration"
+            )
+        for key, value in node.items():
+            check_targets(value, f"{path}.{key}" if path else str(key))
+    elif isinstance(node, list):
+        for i, value in enumerate(node):
+            check_targets(value, f"{path}[{i}]")
+
+
+def _allowed_target(target: Any) -> bool:
+    if not isinstance(target, str) or not target.startswith(TARGET_PREFIX):
+        return False
+    if target in TARGET_FUNCTIONS:
+        return True
+    from hydra.utils import get_object
+
+    try:
+        return inspect.isclass(get_object(target))  # imports only this project's own modules
+    except Exception:
+        return False
+
+
+def _target(node: Any) -> Any:
+    from hydra.utils import get_object
+
+    return get_object(node["_target_"])
+
+
+# ---------------------------------------------------------------- resume
 
 
 #: What a resumed run may change of its saved configuration: how long and how it runs, not what it is.
@@ -34,6 +264,7 @@ RESUMABLE = (
 
 def resumed_config(saved: dict, cfg: DictConfig, overrides: list[str]) -> DictConfig:
     """A checkpoint's configuration, with the keys the user overrode taken from the composed ``cfg``."""
+    check_targets(saved)
     resumed = OmegaConf.create(saved)
     for override in overrides:
         key = override.split("=", 1)[0].lstrip("+~")
@@ -74,7 +305,8 @@ def resolve_train_groups(cfg: DictConfig, env) -> list[str]:
 
 
 def build(node, **kwargs):
-    """``hydra.utils.instantiate`` that surfaces a config group's own ``ValueError`` as it is.
+    """``hydra.utils.instantiate`` of a config node whose targets ``check_targets`` allows, surfacing a
+    config group's own ``ValueError`` as it is.
 
     Hydra wraps every error raised while building an object; a bad value is the user's to fix, so its
     message (which names the value and the choices) should be what they see.
@@ -82,6 +314,7 @@ def build(node, **kwargs):
     from hydra.errors import InstantiationException
     from hydra.utils import instantiate
 
+    check_targets(node)
     try:
         return instantiate(node, _convert_="object", **kwargs)
     except InstantiationException as err:

@@ -13,19 +13,19 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-from dataclasses import dataclass
+import sys
 from pathlib import Path
 
 import numpy as np
 import torch
-from hydra.utils import instantiate
 from omegaconf import OmegaConf
 from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from marl_sp.checkpoint import LAST, safe_load
+from marl_sp.config import build
 from marl_sp.envs.stats import EpisodeStats
 from marl_sp.ppo import make_actor
+from marl_sp.run import RunDir, find_runs, load_checkpoint, usable_runs
 from marl_sp.scripted import GreedyPredator, UniformRandomPolicy
 
 
@@ -48,44 +48,14 @@ def play(
     return stats.update(rollout)
 
 
-@dataclass
-class Run:
-    """A finished training run: where it is, what it is called, and its saved configuration."""
-
-    path: Path
-    label: str
-    config: dict
-
-
-def find_runs(paths: list[str | Path]) -> list[Run]:
-    """Runs (folders with ``checkpoints/last.pt``) given directly or anywhere under the given folders."""
-    runs = []
-    for path in map(Path, paths):
-        found = (
-            [path]
-            if (path / "checkpoints" / LAST).exists()
-            else sorted(p.parent.parent for p in path.rglob(f"checkpoints/{LAST}"))
-        )
-        if not found:
-            raise FileNotFoundError(f"no training run (checkpoints/{LAST}) in {path}")
-        for run in found:
-            config = safe_load(run / "checkpoints" / LAST)["config"]
-            sp = config["selfplay"]
-            scheme = "baseline" if sp["name"] == "none" else sp["name"]
-            role = sp.get("role", {}).get("name")
-            label = f"{scheme}{'/' + role if role and role != 'teammates' else ''} s{config['seed']}"
-            runs.append(Run(run, label, config))
-    labels = [r.label for r in runs]
-    for run in runs:  # same scheme and seed from two sweeps: tell them apart
-        if labels.count(run.label) > 1:
-            run.label = f"{run.label} ({run.path.name})"
-    return runs
-
-
 def load_policies(run_dir: str | Path, env, device: str = "cpu") -> dict:
-    """The final actors of a training run (its ``checkpoints/last.pt``), one per group, for ``env``."""
-    saved = safe_load(Path(run_dir) / "checkpoints" / LAST, map_location=device)
-    model = instantiate(OmegaConf.create(saved["config"])["model"], _convert_="object")
+    """The final actors of a training run (its checkpoint), one per group, for ``env``.
+
+    The model is rebuilt from the stored configuration through ``build``, which allows only this
+    project's classes: a checkpoint is data, and nothing it names runs.
+    """
+    saved = load_checkpoint(RunDir(run_dir).checkpoint, map_location=device)
+    model = build(OmegaConf.create(saved["config"])["model"])
     actors = {}
     for group in env.group_map:
         actor = make_actor(env, group, model).to(device)
@@ -273,21 +243,30 @@ def main(argv: list[str] | None = None) -> list[Path]:
     parser.add_argument("--out", type=Path, default=None, help="default: <first dir>/evaluation")
     parser.add_argument("--no-references", action="store_true", help="leave out random and greedy play")
     parser.add_argument("--gif", default=None, help="also render an episode of this run (or 'greedy') to GIF")
+    parser.add_argument(
+        "--include-incomplete", action="store_true", help="also play runs that stopped before their budget"
+    )
     args = parser.parse_args(argv)
 
-    runs = sorted(find_runs(args.runs), key=lambda r: r.label)
+    runs = []
+    for run in usable_runs(find_runs(args.runs), args.include_incomplete):
+        if RunDir(run.path).checkpoint.is_file():
+            runs.append(run)
+        else:
+            print(f"warning: {run.path}: no checkpoint to play; left out", file=sys.stderr)
+    runs.sort(key=lambda r: r.name)
     env_cfg = dict(runs[0].config["env"])
     same = lambda env: dict(env, seed=None, device=None, num_envs=None)  # noqa: E731  (what may differ)
-    mismatched = [r.label for r in runs if same(r.config["env"]) != same(env_cfg)]
+    mismatched = [r.name for r in runs if same(r.config["env"]) != same(env_cfg)]
     if mismatched:
-        raise ValueError(f"runs {mismatched} were trained on another env config than {runs[0].label}")
+        raise ValueError(f"runs {mismatched} were trained on another env config than {runs[0].name}")
     if env_cfg["name"] != "adversarial_pursuit":
         raise ValueError(
             f"cross-play is for adversarial_pursuit (predators vs prey), got env {env_cfg['name']!r}"
         )
     env_cfg.update(num_envs=args.worlds, seed=args.seed, return_state=False, device="cpu")
-    env = instantiate(OmegaConf.create(env_cfg))
-    policies = {run.label: load_policies(run.path, env) for run in runs}
+    env = build(OmegaConf.create(env_cfg))
+    policies = {run.name: load_policies(run.path, env) for run in runs}
     predators = {label: p["predator"] for label, p in policies.items()}
     prey = {label: p["prey"] for label, p in policies.items()}
     if not args.no_references:

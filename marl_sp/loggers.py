@@ -9,52 +9,28 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from marl_sp.run import read_csv, write_csv
+
 
 class CSVLogger:
-    """One row per iteration in ``metrics.csv``; a column that appears later widens the file in place.
-
-    ``truncate_after(iteration)`` drops rows past a checkpoint, so a resumed run neither loses nor
-    repeats an iteration.
-    """
+    """One row per iteration in ``metrics.csv``; a column that appears later widens the file in place
+    (through ``marl_sp.run``'s atomic write). ``RunDir.truncate_logs`` cuts it back on resume."""
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.columns: list[str] = []
-        if self.path.exists():
-            with self.path.open(newline="") as f:
-                self.columns = next(csv.reader(f), [])
-
-    def rows(self) -> list[dict[str, str]]:
-        if not self.path.exists():
-            return []
-        with self.path.open(newline="") as f:
-            return list(csv.DictReader(f))
-
-    def truncate_after(self, iteration: int) -> None:
-        if not self.path.exists():
-            return
-        kept = [r for r in self.rows() if int(float(r["iteration"])) <= iteration]
-        self._rewrite(kept)
+        self.columns: list[str] = read_csv(self.path)[0]
 
     def log(self, row: dict[str, Any]) -> None:
         new = [k for k in row if k not in self.columns]
         if new:
-            rows = self.rows()
+            _, rows, _ = read_csv(self.path)
             self.columns += new
-            self._rewrite(rows)
+            write_csv(self.path, self.columns, [r + [""] * len(new) for r in rows])
         with self.path.open("a", newline="") as f:
-            csv.DictWriter(f, self.columns).writerow({k: _fmt(row.get(k)) for k in self.columns})
+            csv.writer(f).writerow([_fmt(row.get(k)) for k in self.columns])
             f.flush()
             os.fsync(f.fileno())
-
-    def _rewrite(self, rows: list[dict[str, Any]]) -> None:
-        tmp = self.path.with_suffix(".csv.tmp")
-        with tmp.open("w", newline="") as f:
-            writer = csv.DictWriter(f, self.columns)
-            writer.writeheader()
-            writer.writerows({k: r.get(k, "") for k in self.columns} for r in rows)
-        os.replace(tmp, self.path)
 
     def close(self) -> None:
         pass

@@ -329,3 +329,32 @@ class GroupLearner:
         self.critic.load_state_dict(state["critic"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.loss.kl_coeff.copy_(state["kl_coeff"])
+
+    # ------------------------------------------------------------------ numerical health
+    @torch.no_grad()
+    def check_finite(self, batch: TensorDictBase) -> None:
+        """Raise ``FloatingPointError`` if an update left this group's parameters, or the logits and
+        values they give on the batch's last observations, non-finite: before the next collection samples
+        from them and before a checkpoint keeps them. One small forward pass per iteration."""
+        bad = [
+            f"{part} parameter {name}"
+            for part, module in (("actor", self.actor), ("critic", self.critic))
+            for name, p in module.named_parameters()
+            if not torch.isfinite(p).all()
+        ]
+        if not bad:
+            last = batch[:, -1].select(*self.actor.in_keys, *self.critic.in_keys, strict=False)
+            outputs = self.actor.module[0](last.clone()).select(*self.actor.module[0].out_keys)
+            outputs.update(self.critic(last.clone()).select(*self.critic.out_keys))
+            bad = [
+                f"{'/'.join(k) if isinstance(k, tuple) else k} (from the updated parameters)"
+                for k, v in outputs.items(include_nested=True, leaves_only=True)
+                if v.is_floating_point() and not torch.isfinite(v).all()
+            ]
+        if bad:
+            raise FloatingPointError(
+                f"group {self.group!r}: the update left non-finite values: {', '.join(bad[:4])}"
+                + (f" and {len(bad) - 4} more" if len(bad) > 4 else "")
+                + " (a learning rate too large for these rewards? algo.lr is "
+                f"{self.algo.lr:g})"
+            )

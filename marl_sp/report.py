@@ -12,7 +12,6 @@ import argparse
 import csv
 import math
 import warnings
-from dataclasses import dataclass
 from functools import reduce
 from pathlib import Path
 from typing import Any
@@ -20,7 +19,8 @@ from typing import Any
 import matplotlib
 import numpy as np
 from matplotlib.figure import Figure  # a bare Figure renders with Agg and leaves pyplot's state alone
-from omegaconf import OmegaConf
+
+from marl_sp.run import Run, assign_labels, find_runs, selfplay_sizes, usable_runs
 
 REWARD = "episode_reward_mean"
 HITS = "predator/hits"
@@ -37,68 +37,7 @@ YLABELS = {
     "predator/team_return": "predator team return per episode",
 }
 STEPS_LABEL = "environment steps (all worlds)"
-SCHEME_ORDER = ("none", "naive", "max_reward")  # the paper's order; other schemes follow alphabetically
 MAX_DEPTH = 3
-
-
-@dataclass
-class Run:
-    """One job of the sweep: what it ran, its config, its metrics (NaN where a cell was empty)."""
-
-    path: Path
-    seed: int
-    scheme: str
-    role: str | None
-    size: int | None
-    config: dict[str, Any]
-    env_steps: np.ndarray
-    metrics: dict[str, np.ndarray]
-    label: str = ""  # scheme, plus " / role" when the sweep has several roles for the scheme
-    group: str = ""  # the trials' group: label, plus " size=N" when the sweep varies selfplay.size
-
-
-# ---------------------------------------------------------------- loading
-
-
-def is_job_dir(d: Path) -> bool:
-    return (d / "metrics.csv").is_file() and (d / ".hydra" / "config.yaml").is_file()
-
-
-def find_job_dirs(sweep_dir: Path, max_depth: int = MAX_DEPTH) -> list[Path]:
-    """Dirs at most ``max_depth`` levels below ``sweep_dir`` holding both a metrics.csv and a Hydra config."""
-    found, level = [], [sweep_dir]
-    for _ in range(max_depth + 1):
-        found += [d for d in level if is_job_dir(d)]
-        level = sorted(c for d in level for c in d.iterdir() if c.is_dir() and not c.name.startswith("."))
-    return sorted(found)
-
-
-def read_metrics(path: Path) -> dict[str, np.ndarray]:
-    """Every column of a metrics.csv as float arrays; empty or non-numeric cells become NaN."""
-    with path.open(newline="") as f:
-        rows = list(csv.reader(f))
-    if not rows:
-        return {}
-    header, body = rows[0], rows[1:]
-    # a row cut short (a job killed mid-write) is padded with NaN
-    padded = [r + [""] * (len(header) - len(r)) for r in body]
-    return {col: np.array([_to_float(r[i]) for r in padded]) for i, col in enumerate(header)}
-
-
-def _to_float(cell: str) -> float:
-    try:
-        return float(cell)
-    except ValueError:
-        return math.nan
-
-
-def read_config(path: Path) -> dict[str, Any]:
-    """The job's composed config, interpolations resolved where they can be."""
-    cfg = OmegaConf.load(path)
-    try:
-        return OmegaConf.to_container(cfg, resolve=True)
-    except Exception:  # unresolvable interpolations, e.g. ${hydra:...}, take many shapes
-        return OmegaConf.to_container(cfg, resolve=False)
 
 
 def _get(cfg: dict[str, Any], dotted: str) -> Any:
@@ -110,63 +49,16 @@ def _get(cfg: dict[str, Any], dotted: str) -> Any:
     return node
 
 
-def load_run(job_dir: Path) -> Run | None:
-    """One job dir as a Run (labels still unset); None, with a warning, when its metrics.csv has no rows."""
-    metrics = read_metrics(job_dir / "metrics.csv")
-    if "env_steps" not in metrics:
-        raise ValueError(f"{job_dir / 'metrics.csv'} has no env_steps column")
-    if len(metrics["env_steps"]) == 0:
-        warnings.warn(f"{job_dir / 'metrics.csv'} has no rows; skipping it", stacklevel=2)
-        return None
-    cfg = read_config(job_dir / ".hydra" / "config.yaml")
-    size = _get(cfg, "selfplay.size")
-    return Run(
-        path=job_dir,
-        seed=int(_get(cfg, "seed") or 0),
-        scheme=str(_get(cfg, "selfplay.name") or "none"),
-        role=_get(cfg, "selfplay.role.name"),
-        size=int(size) if size is not None else None,
-        config=cfg,
-        env_steps=metrics.pop("env_steps"),
-        metrics=metrics,
-    )
-
-
-def assign_labels(runs: list[Run]) -> None:
-    """Set each run's label and group from what varies across the whole sweep."""
-    roles: dict[str, set] = {}
-    for r in runs:
-        roles.setdefault(r.scheme, set()).add(r.role)
-    varies_size = len(selfplay_sizes(runs)) > 1
-    for r in runs:
-        r.label = "baseline (none)" if r.scheme == "none" else r.scheme
-        if len(roles[r.scheme]) > 1:
-            r.label += f" / {r.role}"
-        r.group = r.label + (f" size={r.size}" if varies_size and r.size is not None else "")
-
-
-def selfplay_sizes(runs: list[Run]) -> list[int]:
-    return sorted({r.size for r in runs if r.scheme != "none" and r.size is not None})
-
-
-def _order_key(r: Run) -> tuple:
-    rank = SCHEME_ORDER.index(r.scheme) if r.scheme in SCHEME_ORDER else len(SCHEME_ORDER)
-    return (rank, r.scheme, str(r.role), r.size if r.size is not None else -1, r.seed)
-
-
-def load_runs(sweep_dir: str | Path) -> list[Run]:
-    """A sweep's runs, labelled, ordered: baseline, naive, max_reward, others; then role, size, seed."""
-    sweep_dir = Path(sweep_dir)
-    if not sweep_dir.is_dir():
-        raise FileNotFoundError(f"Sweep dir {sweep_dir} does not exist or is not a directory")
-    runs = [r for d in find_job_dirs(sweep_dir) if (r := load_run(d)) is not None]
+def load_runs(sweep_dir: str | Path, include_incomplete: bool = False) -> list[Run]:
+    """A sweep's runs (``marl_sp.run.find_runs``), labelled, ordered: baseline, naive, max_reward, others;
+    then role, size, seed. Crashed, incomplete and torn runs are left out, each with a warning line,
+    unless ``include_incomplete`` (crashed ones and runs without a row are always left out)."""
+    runs = usable_runs(find_runs([sweep_dir], max_depth=MAX_DEPTH), include_incomplete)
+    runs = [r for r in runs if len(r.env_steps)]
     if not runs:
-        raise FileNotFoundError(
-            f"No runs in {sweep_dir}: no dir up to {MAX_DEPTH} levels below it holds both "
-            "metrics.csv and .hydra/config.yaml"
-        )
-    assign_labels(runs)
-    return sorted(runs, key=_order_key)
+        raise FileNotFoundError(f"No runs with metrics in {sweep_dir}")
+    assign_labels(runs)  # labels from what varies among the runs shown
+    return runs
 
 
 def groups_of(runs: list[Run]) -> dict[str, list[Run]]:
@@ -450,6 +342,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m marl_sp.report", description=__doc__.splitlines()[0])
     p.add_argument("sweep_dir", type=Path, help="a Hydra multirun dir (job dirs up to 3 levels below)")
     p.add_argument("--out", type=Path, default=None, help="output dir (default: <sweep dir>/report)")
+    p.add_argument(
+        "--include-incomplete", action="store_true", help="also count runs that stopped before their budget"
+    )
     p.add_argument("--threshold-reward", type=float, default=DEFAULT_THRESHOLDS[REWARD])
     p.add_argument("--threshold-hits", type=float, default=DEFAULT_THRESHOLDS[HITS])
     p.add_argument("--threshold-hit-rate", type=float, default=DEFAULT_THRESHOLDS["predator/hit_rate"])
@@ -462,7 +357,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     args = parse_args(argv)
     given = (args.threshold_reward, args.threshold_hits, args.threshold_hit_rate, args.threshold_team_return)
     thresholds = dict(zip(METRICS, given, strict=True))
-    runs = load_runs(args.sweep_dir)
+    runs = load_runs(args.sweep_dir, args.include_incomplete)
     out = args.out if args.out is not None else args.sweep_dir / "report"
     out.mkdir(parents=True, exist_ok=True)
     rows = summarize(runs, thresholds)

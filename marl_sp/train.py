@@ -8,6 +8,7 @@ Metrics go to ``metrics.csv`` (and wandb), checkpoints to ``checkpoints/last.pt`
 from __future__ import annotations
 
 import math
+import sys
 import time
 from collections import deque
 from pathlib import Path
@@ -17,15 +18,28 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictSequential
+from torchrl.checkpoint import GlobalRNGState, StopOnSignal
 from tqdm import tqdm
 
-from marl_sp.checkpoint import LAST, atomic_save, rng_state, safe_load, set_rng_state
 from marl_sp.collect import BatchCollector
 from marl_sp.config import build, check_config, check_selfplay, resolve_train_groups, resumed_config
 from marl_sp.envs.stats import EpisodeStats, mean_records
 from marl_sp.loggers import CSVLogger
 from marl_sp.ppo import GroupLearner
+from marl_sp.run import EXIT_STOPPED, RunDir
 from marl_sp.selfplay.selfplay import make_selfplay
+
+
+class RunStopped(Exception):
+    """The run stopped at an iteration boundary on a signal, its checkpoint written: resume it."""
+
+    def __init__(self, signal_name: str, iteration: int, checkpoint: Path) -> None:
+        super().__init__(f"stopped by {signal_name} after iteration {iteration}; checkpoint: {checkpoint}")
+        self.signal_name, self.iteration = signal_name, iteration
+
+
+class BudgetMet(ValueError):
+    """A resumed run that has nothing left to do."""
 
 
 def train(cfg: DictConfig, run_dir: str | Path, resume_overrides: list[str] | None = None) -> dict:
@@ -33,19 +47,31 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_overrides: list[str] | No
 
     If ``run_dir`` holds a checkpoint, the run resumes from it with its own saved configuration; the keys
     named by ``resume_overrides`` (command-line overrides, e.g. a larger ``total_env_steps``) take their
-    values from ``cfg``, and only ``RESUMABLE`` ones may.
+    values from ``cfg``, and only ``RESUMABLE`` ones may. The run dir is locked for the whole run.
+    SIGTERM or SIGINT stop the run after the iteration under way, with a checkpoint (``RunStopped``).
     """
-    run_dir = Path(run_dir)
-    checkpoint = run_dir / "checkpoints" / LAST
-    saved = safe_load(checkpoint) if checkpoint.exists() else None
-    if saved is not None:
-        cfg = resumed_config(saved["config"], cfg, resume_overrides or [])
-    check_config(cfg)
+    run = RunDir(run_dir)
+    with run.writing():
+        saved = run.load_checkpoint() if run.checkpoint.exists() else None
+        if saved is not None:
+            cfg = resumed_config(saved["config"], cfg, resume_overrides or [])
+        check_config(cfg)
+        algo = build(cfg.algo)
+        iterations = math.ceil(cfg.total_env_steps / algo.frames_per_batch)
+        if saved is not None and saved["iteration"] >= iterations:
+            raise BudgetMet(
+                f"total_env_steps={cfg.total_env_steps}: the run in {run.path} has already done it "
+                f"({saved['counters']['env_steps']} env steps, iteration {saved['iteration']} of "
+                f"{iterations}); to train on, resume with a larger total_env_steps"
+            )
+        return _train(cfg, run, saved, algo, iterations)
+
+
+def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: int) -> dict:
+    """Build, restore, loop, save."""
     if cfg.torch_threads:
         torch.set_num_threads(int(cfg.torch_threads))
     torch.manual_seed(cfg.seed)
-
-    algo = build(cfg.algo)
     model = build(cfg.model)
     # The engine's RNG cannot be saved: a resumed run reseeds its worlds from the iteration it resumes at.
     start = saved["iteration"] if saved else 0
@@ -60,34 +86,37 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_overrides: list[str] | No
         actors,
         num_envs=algo.num_envs,
         episode_length=cfg.env.get("max_cycles"),
-        run_dir=run_dir,
+        run_dir=run.path,
         seed=cfg.seed,
     )
     check_selfplay(cfg, selfplay, train_groups)
     policy = TensorDictSequential(*actors.values())
     stats = EpisodeStats.for_env(env, cfg.env.name, cfg.env.get("tag_penalty", -0.2))
     recent = deque(maxlen=algo.num_envs)  # episodes behind each row's means, as RLlib smooths
-    csv_log = CSVLogger(run_dir / "metrics.csv")
     counters = {"iteration": 0, "env_steps": 0, "agent_steps": 0, "wall_s": 0.0}
     if saved is not None:
         for group, state in saved["learners"].items():
             learners[group].load_state_dict(state)
         counters.update(saved["counters"])
         recent.extend(saved["recent_episodes"])
-        set_rng_state(saved["rng"])
-        csv_log.truncate_after(counters["iteration"])
+        GlobalRNGState().load_state_dict(saved["rng"])
+        run.truncate_logs(counters["iteration"])
         for group, sp in selfplay.items():
-            sp.truncate_log_after(counters["iteration"])
             sp.load_state_dict(saved["selfplay"][group])
     else:  # a fresh start: rows and events a killed run left before its first checkpoint are void
-        csv_log.truncate_after(0)
+        run.truncate_logs(None)
         for sp in selfplay.values():
-            sp.truncate_log_after(-1)
             sp.start(iteration=0)
-    loggers = [csv_log] + _extra_loggers(cfg, run_dir, saved)
+    loggers = [CSVLogger(run.metrics)] + _extra_loggers(cfg, run.path, saved)
+
+    def status(state: str, **fields) -> None:
+        run.write_status(state, iteration=counters["iteration"], iterations=iterations, **fields)
+
+    def save() -> None:
+        save_checkpoint(run, cfg, counters, learners, selfplay, recent, loggers)
+        status("running")
 
     n_agents = sum(len(agents) for agents in env.group_map.values())
-    iterations = math.ceil(cfg.total_env_steps / algo.frames_per_batch)
     collector = BatchCollector(
         env,
         cfg.env,
@@ -102,44 +131,59 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_overrides: list[str] | No
     bar = tqdm(total=iterations, initial=counters["iteration"], desc="train", disable=not cfg.progress)
     row: dict = {}
     batches = iter(collector)
+    status("running")
     try:
-        while counters["iteration"] < iterations:
-            t0 = time.perf_counter()
-            batch = next(batches)
-            t1 = time.perf_counter()
-            recent.extend(stats.update(batch))
-            # the gate's view of the policy that collected, and which snapshot played, before a new draw
-            played = {
-                g: {**sp.after_collection(counters["iteration"] + 1, batch), **sp.metrics()}
-                for g, sp in selfplay.items()
-            }
-            learned = {g: learners[g].update(batch, generator) for g in train_groups}
-            t2 = time.perf_counter()
+        with StopOnSignal() as stop:
+            while counters["iteration"] < iterations:
+                t0 = time.perf_counter()
+                batch = next(batches)
+                t1 = time.perf_counter()
+                recent.extend(stats.update(batch))
+                # the gate's view of the policy that collected, and which snapshot played, before a new draw
+                played = {
+                    g: {**sp.after_collection(counters["iteration"] + 1, batch), **sp.metrics()}
+                    for g, sp in selfplay.items()
+                }
+                learned = {g: learners[g].update(batch, generator) for g in train_groups}
+                for g in train_groups:  # before the next collection samples, before a checkpoint keeps them
+                    learners[g].check_finite(batch)
+                t2 = time.perf_counter()
 
-            counters["iteration"] += 1
-            for sp in selfplay.values():
-                sp.resample(counters["iteration"])
-            collector.update_policy_weights_()
-            counters["env_steps"] += algo.frames_per_batch
-            counters["agent_steps"] += algo.frames_per_batch * n_agents
-            counters["wall_s"] += t2 - t0
-            row = {
-                **counters,
-                **mean_records(list(recent)),
-                **{f"{g}/{k}": v for g, group_stats in learned.items() for k, v in group_stats.items()},
-                **{f"{g}/{k}": v for g, sp_stats in played.items() for k, v in sp_stats.items()},
-                "env_steps_per_s": algo.frames_per_batch / (t2 - t0),
-                "agent_steps_per_s": algo.frames_per_batch * n_agents / (t2 - t0),
-                "collect_s": t1 - t0,
-                "train_s": t2 - t1,
-            }
-            for logger in loggers:
-                logger.log(row)
-            done = counters["iteration"] == iterations
-            if done or counters["iteration"] % cfg.checkpoint_every == 0:
-                save_checkpoint(checkpoint, cfg, counters, learners, selfplay, recent, loggers)
-            bar.set_postfix(_progress(row), refresh=False)
-            bar.update(1)
+                counters["iteration"] += 1
+                for sp in selfplay.values():
+                    sp.resample(counters["iteration"])
+                collector.update_policy_weights_()
+                counters["env_steps"] += algo.frames_per_batch
+                counters["agent_steps"] += algo.frames_per_batch * n_agents
+                counters["wall_s"] += t2 - t0
+                row = {
+                    **counters,
+                    **mean_records(list(recent)),
+                    **{f"{g}/{k}": v for g, group_stats in learned.items() for k, v in group_stats.items()},
+                    **{f"{g}/{k}": v for g, sp_stats in played.items() for k, v in sp_stats.items()},
+                    "env_steps_per_s": algo.frames_per_batch / (t2 - t0),
+                    "agent_steps_per_s": algo.frames_per_batch * n_agents / (t2 - t0),
+                    "collect_s": t1 - t0,
+                    "train_s": t2 - t1,
+                }
+                for logger in loggers:
+                    logger.log(row)
+                done = counters["iteration"] == iterations
+                if done or stop.requested or counters["iteration"] % cfg.checkpoint_every == 0:
+                    save()
+                bar.set_postfix(_progress(row), refresh=False)
+                bar.update(1)
+                if stop.requested and not done:
+                    status("stopped", signal=stop.signal_name)
+                    raise RunStopped(stop.signal_name, counters["iteration"], run.checkpoint)
+        status("complete")
+    except (RunStopped, KeyboardInterrupt):  # KeyboardInterrupt: a second signal, mid-iteration
+        if not isinstance(sys.exc_info()[1], RunStopped):
+            status("stopped", signal="a second signal, mid-iteration")
+        raise
+    except BaseException as err:
+        status("crashed", error=f"{type(err).__name__}: {err}")
+        raise
     finally:
         bar.close()
         collector.shutdown()
@@ -148,14 +192,14 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_overrides: list[str] | No
     return row
 
 
-def save_checkpoint(path: Path, cfg, counters, learners, selfplay, recent, loggers) -> None:
+def save_checkpoint(run: RunDir, cfg, counters, learners, selfplay, recent, loggers) -> None:
     """Everything a resumed run needs, as plain data (loads with ``weights_only=True``).
 
     Snapshot parameters live in the menagerie's folders; the checkpoint lists the members, and only
     once it is safely written are folders no checkpoint refers to any more deleted.
     """
     wandb_id = next((lg.id for lg in loggers if hasattr(lg, "id")), None)
-    atomic_save(
+    run.save_checkpoint(
         {
             "config": OmegaConf.to_container(cfg, resolve=True),
             "iteration": counters["iteration"],
@@ -163,10 +207,9 @@ def save_checkpoint(path: Path, cfg, counters, learners, selfplay, recent, logge
             "learners": {g: learner.state_dict() for g, learner in learners.items()},
             "selfplay": {g: sp.state_dict() for g, sp in selfplay.items()},
             "recent_episodes": list(recent),
-            "rng": rng_state(),
+            "rng": GlobalRNGState().state_dict(),
             "wandb_id": wandb_id,
-        },
-        path,
+        }
     )
     for sp in selfplay.values():
         sp.menagerie.collect_garbage(keep=sp.kept_snapshots())
@@ -194,17 +237,20 @@ def _progress(row: dict) -> dict:
 @hydra.main(version_base=None, config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
     run_dir = Path(cfg.resume) if cfg.resume else Path(HydraConfig.get().runtime.output_dir)
+    run = RunDir(run_dir)
     overrides = None
     if cfg.resume:
-        if not (run_dir / "checkpoints" / LAST).exists():
-            raise FileNotFoundError(
-                f"resume={cfg.resume!r}: no checkpoint at {run_dir / 'checkpoints' / LAST}"
-            )
+        if not run.checkpoint.exists():
+            raise FileNotFoundError(f"resume={cfg.resume!r}: no checkpoint at {run.checkpoint}")
         overrides = [
             o for o in HydraConfig.get().overrides.task if not o.startswith(("resume=", "hydra.", "hydra/"))
         ]
-    row = train(cfg, run_dir, resume_overrides=overrides)
-    print(f"\nmetrics:    {run_dir / 'metrics.csv'}\ncheckpoint: {run_dir / 'checkpoints' / LAST}")
+    try:
+        row = train(cfg, run_dir, resume_overrides=overrides)
+    except RunStopped as stopped:
+        print(f"\n{stopped}\nresume: python -m marl_sp.train resume={run_dir}", file=sys.stderr)
+        sys.exit(EXIT_STOPPED)
+    print(f"\nmetrics:    {run.metrics}\ncheckpoint: {run.checkpoint}")
     if row:
         keys = ["iteration", "env_steps", "episode_reward_mean", "predator/hits", "predator/hit_rate"]
         print("last iteration: " + ", ".join(f"{k}={row[k]:.4g}" for k in keys if k in row))

@@ -175,19 +175,20 @@ def test_schemes_train_end_to_end_and_log_every_decision(make_cfg, tmp_path, sch
 def test_menagerie_snapshots_are_the_parameters_that_collected_and_survive_resume(make_cfg, tmp_path):
     # fifo admits every iteration the policy that collected that iteration's batch: the policy as it was
     # after the previous update, i.e. in the previous iteration's checkpoint.
-    from marl_sp.checkpoint import safe_load
+    from marl_sp.run import load_checkpoint
     from marl_sp.selfplay import Menagerie
 
     cfg = make_cfg(*TINY, "selfplay=naive", "selfplay.size=5", "checkpoint_every=1", "total_env_steps=200")
     train(cfg, tmp_path)
-    actors = {1: safe_load(tmp_path / "checkpoints" / "last.pt")["learners"]["predator"]["actor"]}
+    actors = {1: load_checkpoint(tmp_path / "checkpoints" / "last.pt")["learners"]["predator"]["actor"]}
     for iteration in (2, 3):  # each a resumed run: the menagerie must come back from disk intact
         more = f"total_env_steps={200 * iteration}"
         train(
             make_cfg(*TINY, "selfplay=naive", "selfplay.size=5", "checkpoint_every=1", more), tmp_path, [more]
         )
-        actors[iteration] = safe_load(tmp_path / "checkpoints" / "last.pt")["learners"]["predator"]["actor"]
-    saved = safe_load(tmp_path / "checkpoints" / "last.pt")["selfplay"]["predator"]["menagerie"]
+        saved = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
+        actors[iteration] = saved["learners"]["predator"]["actor"]
+    saved = load_checkpoint(tmp_path / "checkpoints" / "last.pt")["selfplay"]["predator"]["menagerie"]
     menagerie = Menagerie(5, tmp_path / "menagerie" / "predator")
     menagerie.load_state_dict(saved)
     by_iteration = {m.iteration: m for m in menagerie}

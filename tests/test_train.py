@@ -18,12 +18,12 @@ from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.objectives.value import GAE
 
-from marl_sp.checkpoint import safe_load
 from marl_sp.envs import make_env
 from marl_sp.envs.stats import mean_records
 from marl_sp.evaluate import load_policies, play
 from marl_sp.models import MLP
 from marl_sp.ppo import GroupLearner, PPOSettings, RLlibClipPPOLoss
+from marl_sp.run import load_checkpoint
 from marl_sp.scripted import UniformRandomPolicy
 from marl_sp.train import train
 
@@ -35,6 +35,7 @@ def read_rows(run_dir: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_predators_learn_to_hunt_on_map_20(make_cfg, tmp_path):
     # 80,000 env steps of ppo_fast, then seeded evaluation episodes of the final policies.
     cfg = make_cfg(
@@ -142,13 +143,13 @@ def test_a_run_writes_metrics_and_a_checkpoint(make_cfg, tmp_path):
         "agent_steps_per_s",
     ):
         assert key in row, key
-    saved = safe_load(tmp_path / "checkpoints" / "last.pt")
+    saved = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
     assert saved["iteration"] == 5 and set(saved["learners"]) == {"predator", "prey"}
 
 
 def test_only_train_groups_learn(make_cfg, tmp_path):
     train(make_cfg(*TINY, "total_env_steps=400", "train_groups=[predator]"), tmp_path)
-    saved = safe_load(tmp_path / "checkpoints" / "last.pt")
+    saved = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
     env = make_env("adversarial_pursuit", map_size=20)
     torch.manual_seed(0)  # the run's initial weights: same seed, same construction order
     learners = {
@@ -175,6 +176,7 @@ def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_loses_and_repeats_no_iteration(tmp_path):
     run_dir = tmp_path / "run"
     args = [
@@ -207,7 +209,7 @@ def test_resume_after_sigkill_loses_and_repeats_no_iteration(tmp_path):
     assert killed_at is not None, (
         f"the run ended or stalled before it could be killed: {proc.stderr.read()[-2000:]}"
     )
-    saved = safe_load(checkpoint)
+    saved = load_checkpoint(checkpoint)
     assert saved["iteration"] < 12
     members = saved["selfplay"]["predator"]["menagerie"]["members"]
 
@@ -216,7 +218,7 @@ def test_resume_after_sigkill_loses_and_repeats_no_iteration(tmp_path):
     rows = read_rows(run_dir)
     assert [int(r["iteration"]) for r in rows] == list(range(1, 13)), "every iteration exactly once"
     assert int(rows[-1]["env_steps"]) == 2400
-    assert safe_load(checkpoint)["iteration"] == 12
+    assert load_checkpoint(checkpoint)["iteration"] == 12
     # the resumed run started from the checkpoint's menagerie: its log agrees with it at that point
     import json
 
@@ -274,4 +276,4 @@ def test_wandb_logger_runs_offline_without_a_network(make_cfg, tmp_path, monkeyp
     assert time.time() - start < 120
     runs = list((tmp_path / "wandb").glob("offline-run-*"))
     assert len(runs) == 1 and any(runs[0].glob("*.wandb"))
-    assert safe_load(tmp_path / "checkpoints" / "last.pt")["wandb_id"]
+    assert load_checkpoint(tmp_path / "checkpoints" / "last.pt")["wandb_id"]

@@ -32,6 +32,16 @@ MAGENT_ENVS: dict[str, str] = {
     "tiger_deer": "magent2.environments.tiger_deer_v4",
 }
 
+#: The smallest ``map_size`` each env's agents fit on (measured on MAgent2 0.3: smaller maps fail in the
+#: engine with an assertion or an IndexError). gather has a fixed map.
+MIN_MAP_SIZE: dict[str, int] = {
+    "adversarial_pursuit": 9,
+    "battle": 12,
+    "battlefield": 46,
+    "combined_arms": 16,
+    "tiger_deer": 10,
+}
+
 #: MAgent2 envs in which no agent ever dies, so no ``mask`` is needed.
 IMMORTAL_ENVS = frozenset({"adversarial_pursuit"})
 
@@ -53,6 +63,19 @@ def magent_kwargs(name: str) -> set[str]:
     config_params = set(inspect.signature(get_config).parameters)
     accepted |= config_params - {"map_size", "size", "minimap_mode", "seed"}
     return accepted - {"render_mode"}
+
+
+def magent_defaults(name: str) -> dict[str, Any]:
+    """The default of each keyword a MAgent2 env takes (its reward args included): what type it wants."""
+    module = magent_module(name)
+    get_config = importlib.import_module(module.parallel_env.__module__).get_config
+    reward_args = getattr(importlib.import_module(module.parallel_env.__module__), "default_reward_args", {})
+    defaults = {k: float(v) for k, v in reward_args.items()}  # gather's dead_penalty=-1 is a number too
+    for function in (get_config, module.parallel_env):
+        for key, p in inspect.signature(function).parameters.items():
+            if p.default is not inspect.Parameter.empty:
+                defaults[key] = p.default
+    return {k: v for k, v in defaults.items() if k in magent_kwargs(name)}
 
 
 def make_magent_parallel_env(name: str, **env_kwargs: Any):

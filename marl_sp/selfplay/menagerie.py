@@ -5,7 +5,8 @@ cloned so that later training never changes them, and its metadata: a run-unique
 taken at, the mean reward that admitted it, and ratings where a sampler keeps them.
 
 On disk each snapshot's parameters live in their own folder in tensordict's memmap format, written once
-(to a temporary folder, then renamed); which snapshots are members is part of the trainer's checkpoint
+(through ``marl_sp.run.atomic_path``) and read back as tensors only (``marl_sp.run.read_tensors``: a folder
+is data, never unpickled); which snapshots are members is part of the trainer's checkpoint
 (``state_dict``), so a resumed run has exactly the menagerie it had at its last checkpoint.
 """
 
@@ -20,6 +21,8 @@ from typing import Any
 
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
+
+from marl_sp.run import atomic_path, read_tensors
 
 
 @dataclass
@@ -92,18 +95,14 @@ class Menagerie:
         return self.directory / f"snapshot_{snapshot_id:06d}"
 
     def _write(self, snapshot: Snapshot) -> None:
-        final = self._folder(snapshot.id)
-        tmp = final.with_name(final.name + ".tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
-        snapshot.params.memmap(tmp)
         # A folder of this id can only be a leftover of a killed run that got past its checkpoint:
-        # the resumed run re-creates the id with new parameters, which must win.
-        shutil.rmtree(final, ignore_errors=True)
-        os.replace(tmp, final)
+        # the resumed run re-creates the id with new parameters, which replace it.
+        with atomic_path(self._folder(snapshot.id)) as tmp:
+            snapshot.params.memmap(tmp)
 
     def read(self, meta: dict[str, Any]) -> Snapshot:
         """A snapshot from its folder and metadata (as ``Snapshot.meta`` gives it)."""
-        params = TensorDict.load_memmap(self._folder(meta["id"])).clone().lock_()
+        params = read_tensors(self._folder(meta["id"])).lock_()
         reward = math.nan if meta["reward"] is None else float(meta["reward"])
         return Snapshot(meta["id"], meta["iteration"], reward, params, dict(meta["ratings"]))
 
@@ -132,6 +131,6 @@ class Menagerie:
             return
         wanted = {m.id for m in self.members} | (keep or set())
         for folder in self.directory.glob("snapshot_*"):
-            name = folder.name.removesuffix(".tmp")
+            name = folder.name.removesuffix(".tmp")  # .tmp: left by older versions of this code
             if folder.name.endswith(".tmp") or int(name.split("_")[1]) not in wanted:
                 shutil.rmtree(folder, ignore_errors=True)

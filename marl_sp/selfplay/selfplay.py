@@ -19,9 +19,7 @@ How the sampled policy plays (``role``):
 from __future__ import annotations
 
 import copy
-import json
 import math
-import os
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +30,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from marl_sp.ppo import current_policy_steps
+from marl_sp.run import RunDir, append_jsonl
 from marl_sp.selfplay.gates import Gate
 from marl_sp.selfplay.menagerie import Menagerie, Snapshot
 from marl_sp.selfplay.samplers import Sampler
@@ -228,9 +227,7 @@ class SelfPlay:
             "snapshot_reward": None if snapshot is None or math.isnan(snapshot.reward) else snapshot.reward,
             "members": self.menagerie.summary() if members is None else members,
         }
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        with self.log_path.open("a") as f:
-            f.write(json.dumps(record) + "\n")
+        append_jsonl(self.log_path, record)
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
@@ -262,22 +259,6 @@ class SelfPlay:
         """Snapshot folders to keep besides the members': the draw that is playing."""
         return {self.sampled.id} if self.sampled is not None else set()
 
-    def truncate_log_after(self, iteration: int) -> None:
-        """Drop this group's events past a checkpoint, so that a resumed run logs each decision once."""
-        if not self.log_path.exists():
-            return
-        kept = []
-        for line in self.log_path.read_text().splitlines():
-            try:
-                event = json.loads(line)
-            except json.JSONDecodeError:  # a line torn by the kill
-                continue
-            if event["group"] != self.group or event["iteration"] <= iteration:
-                kept.append(line)
-        tmp = self.log_path.with_suffix(".jsonl.tmp")
-        tmp.write_text("".join(line + "\n" for line in kept))
-        os.replace(tmp, self.log_path)
-
 
 def make_selfplay(
     cfg,
@@ -299,6 +280,11 @@ def make_selfplay(
     groups = cfg.get("groups") or []
     groups = [groups] if isinstance(groups, str) else list(groups)
     if not groups:
+        if cfg.get("name", "none") != "none":
+            raise ValueError(
+                f"selfplay.groups=[] under selfplay={cfg.name}: must name at least one group that "
+                "self-plays (or use selfplay=none)"
+            )
         return {}
     unknown = [g for g in groups if g not in env.group_map]
     if unknown:
@@ -334,8 +320,8 @@ def make_selfplay(
             num_envs=num_envs,
             n_agents=n_agents,
             episode_length=episode_length,
-            directory=Path(run_dir) / "menagerie" / group,
-            log_path=Path(run_dir) / "menagerie.jsonl",
+            directory=RunDir(run_dir).menagerie(group),
+            log_path=RunDir(run_dir).menagerie_log,
             reward_window=window,
             seed=seed + 1000 * (i + 1),
         )
