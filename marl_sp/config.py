@@ -194,10 +194,13 @@ def _describe(expected: Any) -> str:
         return "null"
     if origin in (list, tuple) or expected in (list, tuple):
         args = typing.get_args(expected)
-        return f"a list of {_describe(args[0])}s" if args else "a list"
+        return f"a list of {_PLURAL.get(args[0], _describe(args[0]))}" if args else "a list"
     if origin is dict or expected is dict:
         return "a mapping"
     return getattr(expected, "__name__", str(expected))
+
+
+_PLURAL = {bool: "booleans", int: "integers", float: "numbers", str: "strings"}
 
 
 def _at_least(key: str, value: Any, low: int, why: str = "") -> None:

@@ -22,7 +22,7 @@ from omegaconf import OmegaConf
 from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from marl_sp.config import build
+from marl_sp.config import build, check_targets
 from marl_sp.envs.stats import EpisodeStats
 from marl_sp.ppo import make_actor
 from marl_sp.run import RunDir, find_runs, load_checkpoint, usable_runs
@@ -55,6 +55,7 @@ def load_policies(run_dir: str | Path, env, device: str = "cpu") -> dict:
     project's classes: a checkpoint is data, and nothing it names runs.
     """
     saved = load_checkpoint(RunDir(run_dir).checkpoint, map_location=device)
+    check_targets(saved["config"])
     model = build(OmegaConf.create(saved["config"])["model"])
     actors = {}
     for group in env.group_map:
@@ -114,6 +115,8 @@ def ratings(rows: list[dict]) -> dict[str, dict[str, tuple[float, float]]]:
         players = {name: model.rating(name=name) for name in dict.fromkeys(r[side] for r in rows)}
         for opponent in dict.fromkeys(r[other] for r in rows):
             games = [r for r in rows if r[other] == opponent]
+            if len(games) < 2:  # a match needs two policies of this side (one run, no references)
+                continue
             for episode in range(min(len(r["per_episode_hits"]) for r in games)):
                 teams = [[players[r[side]]] for r in games]
                 scores = [sign * r["per_episode_hits"][episode] for r in games]  # rank 1 is best
@@ -255,6 +258,8 @@ def main(argv: list[str] | None = None) -> list[Path]:
         else:
             print(f"warning: {run.path}: no checkpoint to play; left out", file=sys.stderr)
     runs.sort(key=lambda r: r.name)
+    for run in runs:  # a stored config is data: only this project's classes may be built from it
+        check_targets(run.config)
     env_cfg = dict(runs[0].config["env"])
     same = lambda env: dict(env, seed=None, device=None, num_envs=None)  # noqa: E731  (what may differ)
     mismatched = [r.name for r in runs if same(r.config["env"]) != same(env_cfg)]

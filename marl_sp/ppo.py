@@ -273,7 +273,16 @@ class GroupLearner:
         for epoch in range(self.algo.num_epochs):
             order = torch.randperm(rows, generator=generator, device="cpu").to(data.device)
             for index in order.split(size):
-                out = self.sgd_step(data[index], epoch)
+                try:
+                    out = self.sgd_step(data[index], epoch)
+                except RuntimeError as err:
+                    if "probability tensor contains" not in str(err):  # torch's words for it
+                        raise
+                    raise FloatingPointError(
+                        f"group {self.group!r}: SGD step {count + 1} (epoch {epoch}) found the actor's "
+                        "logits non-finite: an earlier step of this update blew the parameters up "
+                        f"(a learning rate too large? algo.lr={self.algo.lr:g})"
+                    ) from None
                 for k in (
                     "loss_objective",
                     "loss_critic",
@@ -333,9 +342,10 @@ class GroupLearner:
     # ------------------------------------------------------------------ numerical health
     @torch.no_grad()
     def check_finite(self, batch: TensorDictBase) -> None:
-        """Raise ``FloatingPointError`` if an update left this group's parameters, or the logits and
-        values they give on the batch's last observations, non-finite: before the next collection samples
-        from them and before a checkpoint keeps them. One small forward pass per iteration."""
+        """Raise ``FloatingPointError`` if an update left this group's parameters, or the logits they give
+        on the batch's observations (and the values on its last ones), non-finite: before the next
+        collection samples from them and before a checkpoint keeps them. Once per iteration; the forward
+        pass costs a few percent of the update's (measured in the README)."""
         bad = [
             f"{part} parameter {name}"
             for part, module in (("actor", self.actor), ("critic", self.critic))
@@ -343,18 +353,21 @@ class GroupLearner:
             if not torch.isfinite(p).all()
         ]
         if not bad:
-            last = batch[:, -1].select(*self.actor.in_keys, *self.critic.in_keys, strict=False)
-            outputs = self.actor.module[0](last.clone()).select(*self.actor.module[0].out_keys)
-            outputs.update(self.critic(last.clone()).select(*self.critic.out_keys))
+            net = self.actor.module[0]  # the ProbabilisticActor's distribution-parameter network
+            last = batch[:, -1].select(*self.critic.in_keys, strict=False).clone()
+            outputs = [
+                net(batch.select(*net.in_keys, strict=False).clone()).select(*net.out_keys),
+                self.critic(last).select(*self.critic.out_keys),
+            ]
             bad = [
-                f"{'/'.join(k) if isinstance(k, tuple) else k} (from the updated parameters)"
-                for k, v in outputs.items(include_nested=True, leaves_only=True)
+                "/".join(k) if isinstance(k, tuple) else k
+                for out in outputs
+                for k, v in out.items(include_nested=True, leaves_only=True)
                 if v.is_floating_point() and not torch.isfinite(v).all()
             ]
         if bad:
             raise FloatingPointError(
-                f"group {self.group!r}: the update left non-finite values: {', '.join(bad[:4])}"
+                f"group {self.group!r}: the update left non-finite {', '.join(bad[:4])}"
                 + (f" and {len(bad) - 4} more" if len(bad) > 4 else "")
-                + " (a learning rate too large for these rewards? algo.lr is "
-                f"{self.algo.lr:g})"
+                + f" (a learning rate too large? algo.lr={self.algo.lr:g})"
             )

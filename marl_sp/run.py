@@ -13,7 +13,7 @@ it", "who may write it", "how far did it get" and "what of it can be trusted":
   iteration and drops lines torn by a kill, so a resumed run neither loses nor repeats an entry.
 - checkpoints hold plain data only and load with ``torch.load(weights_only=True)``; a file that does not
   load is an error naming it.
-- ``run.json`` says what became of the run: running (with its writer), complete, stopped by a signal,
+- ``run.json`` says what became of the run: running, complete, stopped by a signal,
   crashed (with the error); ``find_runs`` reads it for ``report`` and ``evaluate``.
 """
 
@@ -158,7 +158,6 @@ class RunDir:
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
-        self._lock: FileLock | None = None
 
     # ------------------------------------------------------------------ layout
     @property
@@ -192,24 +191,33 @@ class RunDir:
     # ------------------------------------------------------------------ one writer
     @contextmanager
     def writing(self) -> Iterator[RunDir]:
-        """Hold the run dir's lock while the block writes there; fail at once if another process does."""
+        """Hold the run dir's lock while the block writes there; fail at once if another process does.
+
+        The lock file names its holder (pid, host, since when) for the error a second writer gets.
+        """
         self.path.mkdir(parents=True, exist_ok=True)
-        lock = FileLock(self.lock_file, timeout=0)
+        lock = FileLock(self.lock_file, timeout=0, preserve_lock_file=True)
         try:
             lock.acquire()
         except Timeout:
-            holder = (self.read_status() or {}).get("writer") or {}
+            try:
+                holder = json.loads(self.lock_file.read_text() or "{}")
+            except (OSError, ValueError):
+                holder = {}
             raise RunDirLocked(
                 f"{self.path} is being written by another run (pid {holder.get('pid', '?')} on host "
                 f"{holder.get('host', '?')}, since {holder.get('since', '?')}); wait for it to end, or "
                 "choose another run dir"
             ) from None
-        self._lock = lock
         try:
+            # the holder's name in the lock file itself: the one file a second writer can trust to be
+            # about the current holder (a dead holder's lock, with its stale name, is simply taken over)
+            owner = {"pid": os.getpid(), "host": socket.gethostname(), "since": _now()}
+            with open(self.lock_file, "w") as f:
+                f.write(json.dumps(owner))
             self.remove_leftovers()
             yield self
         finally:
-            self._lock = None
             lock.release()
 
     def is_being_written(self) -> bool:
@@ -237,9 +245,7 @@ class RunDir:
     def write_status(self, state: str, **fields: Any) -> None:
         if state not in STATES:
             raise ValueError(f"unknown run state {state!r}; choices: {list(STATES)}")
-        status = {"state": state, "time": time.strftime("%Y-%m-%dT%H:%M:%S"), **fields}
-        if state == "running":
-            status["writer"] = {"pid": os.getpid(), "host": socket.gethostname(), "since": status["time"]}
+        status = {"state": state, "time": _now(), **fields}
         write_text(self.status_file, json.dumps(status, indent=1) + "\n")
 
     def read_status(self) -> dict[str, Any] | None:
@@ -355,6 +361,10 @@ def read_tensors(folder: str | os.PathLike):
     return TensorDict(fields, batch_size=[int(n) for n in meta.get("shape", [])])
 
 
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S")
+
+
 def _number(value: Any) -> float:
     try:
         return float(value)
@@ -391,13 +401,14 @@ class Run:
 
 
 def is_run_dir(path: Path) -> bool:
-    return (path / "checkpoints" / LAST).is_file() or (path / ".hydra" / "config.yaml").is_file()
+    run = RunDir(path)
+    return run.checkpoint.is_file() or run.hydra_config.is_file() or run.status_file.is_file()
 
 
 def find_runs(paths: list[str | os.PathLike], max_depth: int = 3) -> list[Run]:
     """Every run dir given, or at most ``max_depth`` levels below the given folders, labelled and in order.
 
-    A run dir is a folder with a checkpoint or a Hydra config. Its status comes from ``run.json``, the
+    A run dir is a folder with a checkpoint, a Hydra config or a ``run.json``. Its status comes from ``run.json``, the
     checkpoint's iteration and its budget: complete; incomplete (stopped, killed or still running, and how
     far); crashed (with the error, also a job that never logged a row).
     """
@@ -414,7 +425,7 @@ def find_runs(paths: list[str | os.PathLike], max_depth: int = 3) -> list[Run]:
         if not found:
             raise FileNotFoundError(
                 f"no training run in {path}: no folder up to {max_depth} levels below it holds "
-                f"checkpoints/{LAST} or .hydra/config.yaml"
+                f"checkpoints/{LAST}, .hydra/config.yaml or run.json"
             )
         dirs += sorted(found)
     runs = [read_run(d) for d in dict.fromkeys(dirs)]
