@@ -408,9 +408,9 @@ def is_run_dir(path: Path) -> bool:
 def find_runs(paths: list[str | os.PathLike], max_depth: int = 3) -> list[Run]:
     """Every run dir given, or at most ``max_depth`` levels below the given folders, labelled and in order.
 
-    A run dir is a folder with a checkpoint, a Hydra config or a ``run.json``. Its status comes from ``run.json``, the
-    checkpoint's iteration and its budget: complete; incomplete (stopped, killed or still running, and how
-    far); crashed (with the error, also a job that never logged a row).
+    A run dir is a folder with a checkpoint, a Hydra config or a ``run.json``. Its status comes from
+    ``run.json``, its metrics and its budget: complete; incomplete (stopped, killed or still running, and
+    how far); crashed (with the error, also a job that never logged a row).
     """
     dirs: list[Path] = []
     for path in map(Path, paths):
