@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import re
 import statistics
 from pathlib import Path
@@ -164,3 +165,43 @@ def test_empty_sweep_names_the_dir(tmp_path: Path) -> None:
     (tmp_path / "job" / ".hydra").mkdir(parents=True)  # no metrics.csv: not a run
     with pytest.raises(FileNotFoundError, match=re.escape(str(tmp_path))):
         main([str(tmp_path)])
+
+
+def test_crashed_incomplete_and_torn_runs_are_named_and_left_out(tmp_path: Path, capsys) -> None:
+    budget = {"total_env_steps": 1000 * ITERATIONS, "algo": {"name": "ppo_rllib", "frames_per_batch": 1000}}
+    for seed in (0, 1):
+        write_job(
+            tmp_path / f"ok{seed}", job_config("naive", seed) | budget, metric_rows("naive", seed, True)
+        )
+    crashed = tmp_path / "crashed"
+    write_job(crashed, job_config("naive", 2) | budget, metric_rows("naive", 2, True)[:3])
+    (crashed / "run.json").write_text(json.dumps({"state": "crashed", "error": "FloatingPointError: nan"}))
+    never = tmp_path / "never_started"  # failed at start-up: a Hydra config, no metrics.csv
+    (never / ".hydra").mkdir(parents=True)
+    OmegaConf.save(OmegaConf.create(job_config("naive", 3) | budget), never / ".hydra" / "config.yaml")
+    killed = tmp_path / "killed"
+    write_job(
+        killed,
+        job_config("naive", 4) | budget | {"total_env_steps": 30000},
+        metric_rows("naive", 4, True)[:8],
+    )
+    (killed / "run.json").write_text(
+        json.dumps({"state": "running", "iterations": 30})
+    )  # as SIGKILL leaves it
+    torn = tmp_path / "torn"
+    write_job(torn, job_config("naive", 5) | budget, metric_rows("naive", 5, True))
+    with (torn / "metrics.csv").open("a") as f:
+        f.write("21,21000,10.")  # a row cut by a kill
+
+    main([str(tmp_path)])
+    err = capsys.readouterr().err
+    assert f"warning: {crashed}: crashed at iteration 3 of 20: FloatingPointError: nan" in err
+    assert f"warning: {never}: crashed before its first iteration" in err
+    assert f"warning: {killed}: killed at iteration 8 of 30" in err
+    assert f"warning: {torn}: metrics.csv has torn lines" in err
+    assert "- runs: 2 in 1 groups" in (tmp_path / "report" / "summary.md").read_text()
+
+    main([str(tmp_path), "--include-incomplete"])  # killed and torn runs join; crashed ones never do
+    assert "- runs: 4 in 1 groups" in (tmp_path / "report" / "summary.md").read_text()
+    runs = {r.path.name: r for r in load_runs(tmp_path, include_incomplete=True)}
+    assert len(runs["torn"].env_steps) == ITERATIONS, "a torn metrics.csv is read up to its last whole row"

@@ -308,3 +308,15 @@ def test_a_signal_stops_at_the_iteration_boundary_with_a_checkpoint_and_resume_l
     assert iterations(run_dir) == list(range(1, 13)), "every iteration exactly once"
     (run,) = find_runs([tmp_path])
     assert run.status == "complete"
+
+
+def test_evaluate_plays_complete_runs_only_and_one_run_without_references(make_cfg, tmp_path, capsys):
+    train(make_cfg(*TINY, "total_env_steps=200"), tmp_path / "complete")
+    train(make_cfg(*TINY, "total_env_steps=200", "seed=1"), tmp_path / "killed")
+    RunDir(tmp_path / "killed").write_status("running", iteration=1, iterations=5)  # as SIGKILL leaves it
+    out = tmp_path / "evaluation"
+    evaluate_main([str(tmp_path), "--no-references", "--episodes", "1", "--worlds", "1", "--out", str(out)])
+    assert f"warning: {tmp_path / 'killed'}: killed at iteration 1 of 5" in capsys.readouterr().err
+    with (out / "crossplay.csv").open() as f:
+        pairs = [(r["predators"], r["prey"]) for r in csv.DictReader(f)]
+    assert pairs == [("baseline (none) s0", "baseline (none) s0")], "the same label as report's"
