@@ -8,6 +8,8 @@ Metrics go to ``metrics.csv`` (and wandb), checkpoints to ``checkpoints/last.pt`
 from __future__ import annotations
 
 import math
+import os
+import signal
 import sys
 import time
 from collections import deque
@@ -133,7 +135,7 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
     batches = iter(collector)
     status("running")
     try:
-        with StopOnSignal() as stop:
+        with StopOnSignal(stop_signals()) as stop:
             while counters["iteration"] < iterations:
                 t0 = time.perf_counter()
                 batch = next(batches)
@@ -192,6 +194,17 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
     return row
 
 
+def stop_signals() -> tuple[int, ...]:
+    """SIGTERM and SIGINT, and submitit's preemption signal (``SUBMITIT_PREEMPT_SIGNAL``, USR2) when a
+    handler for it is installed: the run checkpoints at the iteration boundary first, and ``main`` then
+    hands the signal on to submitit, which requeues the job."""
+    signals = [signal.SIGTERM, signal.SIGINT]
+    preempt = getattr(signal, "SIG" + os.environ.get("SUBMITIT_PREEMPT_SIGNAL", "USR2"), None)
+    if preempt is not None and callable(signal.getsignal(preempt)):
+        signals.append(preempt)
+    return tuple(signals)
+
+
 def save_checkpoint(run: RunDir, cfg, counters, learners, selfplay, recent, loggers) -> None:
     """Everything a resumed run needs, as plain data (loads with ``weights_only=True``).
 
@@ -245,10 +258,14 @@ def main(cfg: DictConfig) -> None:
         overrides = [
             o for o in HydraConfig.get().overrides.task if not o.startswith(("resume=", "hydra.", "hydra/"))
         ]
+    handlers = {s: signal.getsignal(s) for s in stop_signals()}
     try:
         row = train(cfg, run_dir, resume_overrides=overrides)
     except RunStopped as stopped:
         print(f"\n{stopped}\nresume: python -m marl_sp.train resume={run_dir}", file=sys.stderr)
+        handler = handlers.get(getattr(signal, stopped.signal_name, None))
+        if stopped.signal_name not in ("SIGTERM", "SIGINT") and callable(handler):
+            handler(getattr(signal, stopped.signal_name), None)  # submitit: requeue the job, then exit
         sys.exit(EXIT_STOPPED)
     print(f"\nmetrics:    {run.metrics}\ncheckpoint: {run.checkpoint}")
     if row:

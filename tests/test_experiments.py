@@ -46,6 +46,7 @@ def final_values(run_dir: Path, metric: str) -> float:
     return [float(r[metric]) for r in rows if r.get(metric)][-1]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("launcher", ["local", "submitit_local"])
 def test_a_2x2_sweep_runs_through_the_launcher_and_reports(tmp_path, launcher):
     sweep_dir = sweep(tmp_path, launcher)
@@ -66,6 +67,7 @@ def test_a_2x2_sweep_runs_through_the_launcher_and_reports(tmp_path, launcher):
             assert row["final_std"] == pytest.approx(np.std(finals))
 
 
+@pytest.mark.slow
 def test_cross_play_diagonal_equals_each_runs_own_match(tmp_path):
     runs = []
     for seed in (0, 1):

@@ -10,3 +10,6 @@ mem_gb: 32
 nodes: 1
 partition: null
 array_parallelism: 64
+# A job at its time limit checkpoints and is requeued (up to this many times), resuming in its run dir;
+# preempted jobs are requeued regardless.
+max_num_timeout: 3
