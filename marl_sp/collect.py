@@ -5,14 +5,15 @@ from __future__ import annotations
 import functools
 from collections.abc import Iterator
 
-from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 
 
 def _make_worker_env(env_cfg: dict, **kwargs):
-    return instantiate(OmegaConf.create(env_cfg), **kwargs)
+    from marl_sp.config import build
+
+    return build(OmegaConf.create(env_cfg), **kwargs)
 
 
 class BatchCollector:

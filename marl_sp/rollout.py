@@ -6,10 +6,10 @@ import time
 
 import hydra
 import torch
-from hydra.utils import instantiate
 from omegaconf import DictConfig
 from tqdm import tqdm
 
+from marl_sp.config import build
 from marl_sp.envs.stats import EpisodeStats, mean_records
 
 
@@ -44,7 +44,7 @@ def random_rollout(env, name: str, steps: int, tag_penalty: float = -0.2, progre
 
 @hydra.main(version_base=None, config_path="../conf", config_name="rollout")
 def main(cfg: DictConfig) -> None:
-    env = instantiate(cfg.env)
+    env = build(cfg.env)
     summary = random_rollout(env, cfg.env.name, cfg.steps, cfg.env.get("tag_penalty", -0.2))
     env.close()
     width = max(map(len, summary))
