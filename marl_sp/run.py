@@ -14,7 +14,8 @@ it", "who may write it", "how far did it get" and "what of it can be trusted":
 - checkpoints hold plain data only and load with ``torch.load(weights_only=True)``; a file that does not
   load is an error naming it.
 - ``run.json`` says what became of the run: running, complete, stopped by a signal,
-  crashed (with the error); ``find_runs`` reads it for ``report`` and ``evaluate``.
+  crashed (with the error), and its configuration (as data); ``find_runs`` reads it for ``report`` and
+  ``evaluate``.
 """
 
 from __future__ import annotations
@@ -440,8 +441,8 @@ def read_run(path: Path) -> Run:
     run_dir = RunDir(path)
     header, rows, torn = read_csv(run_dir.metrics)
     columns = {c: np.array([_cell(r[i]) for r in rows]) for i, c in enumerate(header)}
-    config = _read_config(run_dir)
     status = run_dir.read_status() or {}
+    config = status.get("config") or _read_config(run_dir)
     done = int(columns["iteration"][-1]) if len(columns.get("iteration", [])) else 0
     planned = status.get("iterations") or _planned(config)
     state = status.get("state")

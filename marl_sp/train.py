@@ -101,7 +101,7 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
             learners[group].load_state_dict(state)
         counters.update(saved["counters"])
         recent.extend(saved["recent_episodes"])
-        GlobalRNGState().load_state_dict(saved["rng"])
+        restore_rng(saved["rng"])
         run.truncate_logs(counters["iteration"])
         for group, sp in selfplay.items():
             sp.load_state_dict(saved["selfplay"][group])
@@ -111,8 +111,13 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
             sp.start(iteration=0)
     loggers = [CSVLogger(run.metrics)] + _extra_loggers(cfg, run.path, saved)
 
+    config = OmegaConf.to_container(cfg, resolve=True)
+
     def status(state: str, **fields) -> None:
-        run.write_status(state, iteration=counters["iteration"], iterations=iterations, **fields)
+        # the config too: Hydra rewrites .hydra/ before any lock is taken, even for a writer refused later
+        run.write_status(
+            state, iteration=counters["iteration"], iterations=iterations, config=config, **fields
+        )
 
     def save() -> None:
         save_checkpoint(run, cfg, counters, learners, selfplay, recent, loggers)
@@ -192,6 +197,19 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
         for logger in loggers:
             logger.close()
     return row
+
+
+def restore_rng(state: dict) -> None:
+    """Python, NumPy and torch RNGs as a checkpoint saved them (``GlobalRNGState``'s layout, or the one
+    checkpoints of earlier versions of this project have)."""
+    if "python_version" in state:
+        python, numpy = state["python"], state["numpy"]
+        state = {
+            "python": (state["python_version"], tuple(python[:-1]), python[-1]),
+            "numpy": (numpy["kind"], numpy["keys"], numpy["pos"], *numpy["gauss"]),
+            "torch_cpu": state["torch"],
+        }
+    GlobalRNGState().load_state_dict(state)
 
 
 def stop_signals() -> tuple[int, ...]:

@@ -320,3 +320,42 @@ def test_evaluate_plays_complete_runs_only_and_one_run_without_references(make_c
     with (out / "crossplay.csv").open() as f:
         pairs = [(r["predators"], r["prey"]) for r in csv.DictReader(f)]
     assert pairs == [("baseline (none) s0", "baseline (none) s0")], "the same label as report's"
+
+
+SUBMITIT_LIKE = """
+import signal, sys
+from pathlib import Path
+
+def requeue(signum, frame):  # what submitit's handler does on preemption: requeue the job, exit
+    Path(sys.argv[1]).write_text("requeued")
+    sys.exit(-1)
+
+signal.signal(signal.SIGUSR2, requeue)
+sys.argv = ["marl_sp.train", *sys.argv[2:]]
+from marl_sp.train import main
+main()
+"""
+
+
+@pytest.mark.slow
+def test_submitit_preemption_checkpoints_at_the_boundary_then_requeues(tmp_path):
+    run_dir, requeued = tmp_path / "run", tmp_path / "requeued"
+    args = [*TINY, f"hydra.run.dir={run_dir}", "total_env_steps=2400", "checkpoint_every=1000"]
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SUBMITIT_LIKE, str(requeued), *args],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if (run_dir / "metrics.csv").exists() and len(iterations(run_dir)) >= 2:
+            proc.send_signal(signal.SIGUSR2)
+            break
+        time.sleep(0.05)
+    _, stderr = proc.communicate(timeout=120)
+    assert requeued.read_text() == "requeued", stderr[-3000:]
+    stopped_at = load_checkpoint(run_dir / "checkpoints" / "last.pt")["iteration"]
+    assert stopped_at >= 2 and iterations(run_dir) == list(range(1, stopped_at + 1))
+    assert json.loads((run_dir / "run.json").read_text())["signal"] == "SIGUSR2"
