@@ -226,7 +226,7 @@ class RunDir:
         if not self.lock_file.exists():
             return False
         try:
-            with FileLock(self.lock_file, timeout=0):
+            with FileLock(self.lock_file, timeout=0, preserve_lock_file=True):
                 return False
         except Timeout:
             return True
