@@ -64,8 +64,10 @@ class CheckpointError(RuntimeError):
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """A temporary path next to ``path`` to write a file or a folder at; renamed over ``path`` on success.
 
-    The temporary is flushed to disk before the rename, so after a crash ``path`` is either its old
-    content or the new one; a failed write leaves ``path`` as it was and removes the temporary.
+    The temporary is flushed to disk before the rename, so after a crash a file ``path`` is either its
+    old content or the new one; a failed write leaves ``path`` as it was and removes the temporary. A
+    folder cannot be renamed over another: an old one is removed first (only the menagerie replaces
+    folders, and only the void ones of a run killed after its checkpoint).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -78,7 +80,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
                 os.fsync(fd)
             finally:
                 os.close(fd)
-        if path.is_dir():  # a folder cannot be renamed over a non-empty one
+        if path.is_dir():
             shutil.rmtree(path)
         os.replace(tmp, path)
     except BaseException:
