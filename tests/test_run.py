@@ -326,14 +326,16 @@ SUBMITIT_LIKE = """
 import signal, sys
 from pathlib import Path
 
+marker = Path(sys.argv[1])
+
 def requeue(signum, frame):  # what submitit's handler does on preemption: requeue the job, exit
-    Path(sys.argv[1]).write_text("requeued")
+    marker.write_text("requeued")
     sys.exit(-1)
 
 signal.signal(signal.SIGUSR2, requeue)
 sys.argv = ["marl_sp.train", *sys.argv[2:]]
-from marl_sp.train import main
-main()
+import runpy
+runpy.run_module("marl_sp.train", run_name="__main__", alter_sys=True)  # python -m marl_sp.train
 """
 
 
