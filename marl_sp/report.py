@@ -1,6 +1,7 @@
 """Figures and a summary of a Hydra multirun sweep: ``python -m marl_sp.report <sweep dir> [--out DIR]``.
 
-Reads every job dir (``metrics.csv`` + ``.hydra/config.yaml``) up to 3 levels below the sweep dir and writes
+Reads every run dir up to 3 levels below the sweep dir (``marl_sp.run.find_runs``: crashed, incomplete and
+torn runs are named in a warning line and left out unless ``--include-incomplete``) and writes
 ``fig2.png`` (mean ± std over seeds per label, as the paper's Fig. 2), ``fig3.png`` (every trial per label,
 as Fig. 3), ``menagerie_size.png`` (when the sweep varies ``selfplay.size``) and ``summary.md`` /
 ``summary.csv`` (final, best, steps to a threshold and collapse per label and metric).

@@ -96,19 +96,7 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
     stats = EpisodeStats.for_env(env, cfg.env.name, cfg.env.get("tag_penalty", -0.2))
     recent = deque(maxlen=algo.num_envs)  # episodes behind each row's means, as RLlib smooths
     counters = {"iteration": 0, "env_steps": 0, "agent_steps": 0, "wall_s": 0.0}
-    if saved is not None:
-        for group, state in saved["learners"].items():
-            learners[group].load_state_dict(state)
-        counters.update(saved["counters"])
-        recent.extend(saved["recent_episodes"])
-        restore_rng(saved["rng"])
-        run.truncate_logs(counters["iteration"])
-        for group, sp in selfplay.items():
-            sp.load_state_dict(saved["selfplay"][group])
-    else:  # a fresh start: rows and events a killed run left before its first checkpoint are void
-        run.truncate_logs(None)
-        for sp in selfplay.values():
-            sp.start(iteration=0)
+    restore_checkpoint(run, saved, counters, learners, selfplay, recent)
     loggers = [CSVLogger(run.metrics)] + _extra_loggers(cfg, run.path, saved)
 
     config = OmegaConf.to_container(cfg, resolve=True)
@@ -197,6 +185,23 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
         for logger in loggers:
             logger.close()
     return row
+
+
+def restore_checkpoint(run: RunDir, saved: dict | None, counters, learners, selfplay, recent) -> None:
+    """Put the run back where its checkpoint left it, logs cut back to match; or start it afresh."""
+    if saved is None:  # a fresh start: rows and events a killed run left before its first checkpoint are void
+        run.truncate_logs(None)
+        for sp in selfplay.values():
+            sp.start(iteration=0)
+        return
+    for group, state in saved["learners"].items():
+        learners[group].load_state_dict(state)
+    counters.update(saved["counters"])
+    recent.extend(saved["recent_episodes"])
+    restore_rng(saved["rng"])
+    run.truncate_logs(counters["iteration"])
+    for group, sp in selfplay.items():
+        sp.load_state_dict(saved["selfplay"][group])
 
 
 def restore_rng(state: dict) -> None:
