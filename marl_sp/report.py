@@ -280,12 +280,18 @@ def _distinct(runs: list[Run], key: str) -> str:
     return ", ".join(sorted({str(_get(r.config, key)) for r in runs}))
 
 
-def markdown_summary(runs: list[Run], rows: list[dict[str, Any]], sweep_dir: Path) -> str:
-    """summary.md: a header, the definitions, then one table per metric."""
+def markdown_summary(
+    runs: list[Run], rows: list[dict[str, Any]], sweep_dir: Path, left_out: list[Run] | None = None
+) -> str:
+    """summary.md: a header, the runs left out and why, the definitions, then one table per metric."""
     lines = [
         f"# Sweep summary: `{sweep_dir}`",
         "",
         f"- runs: {len(runs)} in {len(groups_of(runs))} groups",
+        *[
+            f"- left out: `{r.path}`: {r.detail}" + (" (torn metrics.csv)" if r.torn else "")
+            for r in left_out or []
+        ],
         f"- env: {_distinct(runs, 'env.name')}",
         f"- algo: {_distinct(runs, 'algo.name')}",
         "- mean ± std over seeds; std is the population std (ddof=0), so 0 with one seed",
@@ -365,7 +371,9 @@ def main(argv: list[str] | None = None) -> list[Path]:
     written = [plot_fig2(runs, out / "fig2.png"), plot_fig3(runs, out / "fig3.png")]
     if len(selfplay_sizes(runs)) > 1:
         written.append(plot_menagerie_size(runs, out / "menagerie_size.png"))
-    (out / "summary.md").write_text(markdown_summary(runs, rows, args.sweep_dir))
+    used = {r.path for r in runs}
+    left_out = [r for r in find_runs([args.sweep_dir], max_depth=MAX_DEPTH) if r.path not in used]
+    (out / "summary.md").write_text(markdown_summary(runs, rows, args.sweep_dir, left_out))
     written += [out / "summary.md", write_csv(rows, out / "summary.csv")]
     for path in written:
         print(path)

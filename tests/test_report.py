@@ -199,7 +199,9 @@ def test_crashed_incomplete_and_torn_runs_are_named_and_left_out(tmp_path: Path,
     assert f"warning: {never}: crashed before its first iteration" in err
     assert f"warning: {killed}: killed at iteration 8 of 30" in err
     assert f"warning: {torn}: metrics.csv has torn lines" in err
-    assert "- runs: 2 in 1 groups" in (tmp_path / "report" / "summary.md").read_text()
+    summary = (tmp_path / "report" / "summary.md").read_text()
+    assert "- runs: 2 in 1 groups" in summary
+    assert f"- left out: `{killed}`: killed at iteration 8 of 30" in summary
 
     main([str(tmp_path), "--include-incomplete"])  # killed and torn runs join; crashed ones never do
     assert "- runs: 4 in 1 groups" in (tmp_path / "report" / "summary.md").read_text()
