@@ -91,6 +91,11 @@ def current_policy_steps(group: TensorDictBase) -> torch.Tensor:
     return steps
 
 
+def _is_non_finite_sampling(err: Exception) -> bool:
+    """torch's words for sampling from a distribution with non-finite parameters."""
+    return "probability tensor contains" in str(err) or "invalid values" in str(err)
+
+
 class RLlibClipPPOLoss(ClipPPOLoss):
     """TorchRL's clipped PPO loss plus RLlib's KL penalty: ``kl_coeff * KL(old || new)``.
 
@@ -280,27 +285,35 @@ class GroupLearner:
         size = max(1, self.algo.minibatch_size // per_row)
         backup = self._backup()
         steps: list[TensorDictBase] = []
-        failure: RuntimeError | None = None
+        failure: Exception | None = None
         try:
             for _ in range(self.algo.num_epochs):
                 order = torch.randperm(rows, generator=generator, device="cpu").to(data.device)
                 for index in order.split(size):
                     steps.append(self.sgd_step(data[index]).select(*self.LOGGED, "loss", strict=False))
-        except RuntimeError as err:  # e.g. sampling from the NaN logits a non-finite step left behind
+        except (RuntimeError, ValueError) as err:  # torch's distributions refuse non-finite parameters
             failure = err
         outputs = torch.stack(steps) if steps else None  # [sgd steps]
         finite = torch.isfinite(outputs.get("loss")) if steps else torch.ones(1, dtype=torch.bool)
+        steps_per_epoch = max(1, rows // size + bool(rows % size))
         if not bool(finite.all()):  # the one sync of the update
             self._restore(backup)
             bad = int((~finite).nonzero()[0])
-            epoch = bad // max(1, rows // size + bool(rows % size))
             parts = ", ".join(f"{k}={float(v):.4g}" for k, v in outputs[bad].items())
             raise FloatingPointError(
-                f"non-finite PPO loss for group {self.group!r} at SGD step {bad} (epoch {epoch}: {parts}); "
-                "the update was undone"
+                f"non-finite PPO loss for group {self.group!r} at SGD step {bad} "
+                f"(epoch {bad // steps_per_epoch}: {parts}); the update was undone"
             ) from failure
         if failure is not None:
-            raise failure
+            self._restore(backup)
+            if not _is_non_finite_sampling(failure):
+                raise failure
+            # the loss stayed finite, but a step blew the parameters up and the next one sampled from them
+            raise FloatingPointError(
+                f"group {self.group!r}: SGD step {len(steps)} (epoch {len(steps) // steps_per_epoch}) found "
+                "the actor's distribution non-finite: an earlier step of this update blew the parameters up "
+                f"(a learning rate too large? algo.lr={self.algo.lr:g}); the update was undone"
+            ) from None
         keys = [k for k in self.LOGGED if k in outputs.keys() and k != "kl"]
         last_epoch = len(steps) // self.algo.num_epochs
         means = [outputs.get(k).float().mean() for k in keys]
@@ -356,3 +369,36 @@ class GroupLearner:
         self.critic.load_state_dict(state["critic"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.loss.kl_coeff.copy_(state["kl_coeff"])
+
+    # ------------------------------------------------------------------ numerical health
+    @torch.no_grad()
+    def check_finite(self, batch: TensorDictBase) -> None:
+        """Raise ``FloatingPointError`` if an update left this group's parameters, or the logits they give
+        on the batch's observations (and the values on its last ones), non-finite: before the next
+        collection samples from them and before a checkpoint keeps them. Once per iteration; the forward
+        pass costs a few percent of the update's (measured in the README)."""
+        bad = [
+            f"{part} parameter {name}"
+            for part, module in (("actor", self.actor), ("critic", self.critic))
+            for name, p in module.named_parameters()
+            if not torch.isfinite(p).all()
+        ]
+        if not bad:
+            net = self.actor.module[0]  # the ProbabilisticActor's distribution-parameter network
+            last = batch[:, -1].select(*self.critic.in_keys, strict=False).clone()
+            outputs = [
+                net(batch.select(*net.in_keys, strict=False).clone()).select(*net.out_keys),
+                self.critic(last).select(*self.critic.out_keys),
+            ]
+            bad = [
+                "/".join(k) if isinstance(k, tuple) else k
+                for out in outputs
+                for k, v in out.items(include_nested=True, leaves_only=True)
+                if v.is_floating_point() and not torch.isfinite(v).all()
+            ]
+        if bad:
+            raise FloatingPointError(
+                f"group {self.group!r}: the update left non-finite {', '.join(bad[:4])}"
+                + (f" and {len(bad) - 4} more" if len(bad) > 4 else "")
+                + f" (a learning rate too large? algo.lr={self.algo.lr:g})"
+            )

@@ -18,12 +18,12 @@ from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.objectives.value import GAE
 
-from marl_sp.checkpoint import safe_load
 from marl_sp.envs import make_env
 from marl_sp.envs.stats import mean_records
 from marl_sp.evaluate import load_policies, play
 from marl_sp.models import MLP
 from marl_sp.ppo import GroupLearner, PPOSettings, RLlibClipPPOLoss
+from marl_sp.run import load_checkpoint
 from marl_sp.scripted import UniformRandomPolicy
 from marl_sp.train import train
 
@@ -143,13 +143,13 @@ def test_a_run_writes_metrics_and_a_checkpoint(make_cfg, tmp_path):
         "agent_steps_per_s",
     ):
         assert key in row, key
-    saved = safe_load(tmp_path / "checkpoints" / "last.pt")
+    saved = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
     assert saved["iteration"] == 5 and set(saved["learners"]) == {"predator", "prey"}
 
 
 def test_only_train_groups_learn(make_cfg, tmp_path):
     train(make_cfg(*TINY, "total_env_steps=400", "train_groups=[predator]"), tmp_path)
-    saved = safe_load(tmp_path / "checkpoints" / "last.pt")
+    saved = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
     env = make_env("adversarial_pursuit", map_size=20)
     torch.manual_seed(0)  # the run's initial weights: same seed, same construction order
     learners = {
@@ -209,7 +209,7 @@ def test_resume_after_sigkill_loses_and_repeats_no_iteration(tmp_path):
     assert killed_at is not None, (
         f"the run ended or stalled before it could be killed: {proc.stderr.read()[-2000:]}"
     )
-    saved = safe_load(checkpoint)
+    saved = load_checkpoint(checkpoint)
     assert saved["iteration"] < 12
     members = saved["selfplay"]["predator"]["menagerie"]["members"]
 
@@ -218,7 +218,7 @@ def test_resume_after_sigkill_loses_and_repeats_no_iteration(tmp_path):
     rows = read_rows(run_dir)
     assert [int(r["iteration"]) for r in rows] == list(range(1, 13)), "every iteration exactly once"
     assert int(rows[-1]["env_steps"]) == 2400
-    assert safe_load(checkpoint)["iteration"] == 12
+    assert load_checkpoint(checkpoint)["iteration"] == 12
     # the resumed run started from the checkpoint's menagerie: its log agrees with it at that point
     import json
 
@@ -282,6 +282,28 @@ def test_a_non_finite_sgd_step_undoes_the_whole_update(monkeypatch):
         (["train_groups=[wolf]"], "wolf"),
         (["algo.rollout_fragment=30"], "rollout_fragment"),
         (["total_env_steps=0"], "total_env_steps"),
+        (["env.tag_penalty=abc"], r"env\.tag_penalty='abc': must be a number"),
+        (["env.map_size=5"], r"env\.map_size=5: must be >= 9 \(the smallest map adversarial_pursuit"),
+        (["env.map_size=7"], r"env\.map_size=7: must be >= 9"),
+        (["env=battle", "env.map_size=11"], r"env\.map_size=11: must be >= 12 \(the smallest map battle"),
+        (["seed=abc"], r"seed='abc': must be an integer"),
+        (["seed=-1"], r"seed=-1: must be >= 0"),
+        (["algo.lr=abc"], r"algo\.lr='abc': must be a number"),
+        (["torch_threads=-1"], r"torch_threads=-1: must be >= 1"),
+        (["device=meta"], r"device='meta': must be cpu or cuda"),
+        (["env.max_cycles=0"], r"env\.max_cycles=0: must be >= 1"),
+        (["env.max_cycles=-5"], r"env\.max_cycles=-5: must be >= 1"),
+        (["train_groups=[]"], r"train_groups=\[\]: must name at least one group"),
+        (["train_groups=[predator,predator]"], r"train_groups=\['predator', 'predator'\]: must name each"),
+        (["selfplay=naive", "selfplay.groups=[]"], r"selfplay\.groups=\[\] under selfplay=naive"),
+        (["model.hidden=abc"], r"model\.hidden='abc': must be a list of integers"),
+        (["progress=maybe"], r"progress='maybe': must be true or false"),
+        (["collector.num_workers=0"], r"collector\.num_workers=0: must be >= 1"),
+        (
+            ["selfplay=naive", "selfplay/sampler=pfsp", "selfplay.sampler.ema=x"],
+            r"selfplay\.sampler\.ema='x'",
+        ),
+        (["algo._target_=os.system"], r"algo\._target_='os\.system': only this project's classes"),
     ],
 )
 def test_bad_overrides_fail_at_start_up_naming_the_value(make_cfg, tmp_path, overrides, message):
@@ -304,7 +326,7 @@ def test_wandb_logger_runs_offline_without_a_network(make_cfg, tmp_path, monkeyp
     assert time.time() - start < 120
     runs = list((tmp_path / "wandb").glob("offline-run-*"))
     assert len(runs) == 1 and any(runs[0].glob("*.wandb"))
-    assert safe_load(tmp_path / "checkpoints" / "last.pt")["wandb_id"]
+    assert load_checkpoint(tmp_path / "checkpoints" / "last.pt")["wandb_id"]
 
 
 def test_wandb_groups_tell_env_map_algo_scheme_role_and_size_apart(make_cfg):
