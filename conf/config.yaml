@@ -1,8 +1,8 @@
 # python -m marl_sp.train [overrides]  — every group below is chosen by name, e.g. algo=ppo_rllib model=cnn
 defaults:
   - _self_
-  - env: adversarial_pursuit
   - algo: ppo_fast
+  - env: adversarial_pursuit   # after algo: an env config may choose its own algo preset
   - model: mlp
   - selfplay: none
   - logger: csv

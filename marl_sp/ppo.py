@@ -12,8 +12,12 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
+from tensordict.nn.distributions import AddStateIndependentNormalScale
+from torch import nn
 from torch.distributions import Categorical, kl_divergence
-from torchrl.modules import ProbabilisticActor
+from torchrl.data import Bounded
+from torchrl.data import Categorical as CategoricalSpec
+from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
@@ -94,13 +98,13 @@ class RLlibClipPPOLoss(ClipPPOLoss):
     """TorchRL's clipped PPO loss plus RLlib's KL penalty: ``kl_coeff * KL(old || new)``.
 
     RLlib's PPO adds the penalty on top of ratio clipping and adapts its coefficient once per iteration
-    (x1.5 when the mean KL exceeds twice the target, x0.5 below half of it). The KL is exact for the
-    categorical policy, from the logits the behaviour policy stored at collection time.
+    (x1.5 when the mean KL exceeds twice the target, x0.5 below half of it). The KL is exact, between the
+    behaviour policy's distribution, rebuilt from the parameters the actor stored at collection time
+    (categorical logits, or a Gaussian's loc and scale), and the current one.
     """
 
-    def __init__(self, *args, logits_key, kl_coeff: float = 0.2, kl_target: float = 0.01, **kwargs) -> None:
+    def __init__(self, *args, kl_coeff: float = 0.2, kl_target: float = 0.01, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.logits_key = logits_key
         self.kl_target = kl_target
         self.register_buffer("kl_coeff", torch.tensor(float(kl_coeff)))
         self._dist = None
@@ -111,8 +115,9 @@ class RLlibClipPPOLoss(ClipPPOLoss):
         return out
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        out = super().forward(tensordict)
-        old = Categorical(logits=tensordict.get(self.logits_key))
+        out = super().forward(tensordict)  # works on a shallow copy: the stored parameters stay in tensordict
+        old = self.actor_network.module[-1].get_dist(tensordict)
+        # Both squashed Gaussians share the same bijection, under which the KL is that of the base normals.
         kl = kl_divergence(old, self._dist).unsqueeze(-1)
         self._dist = None
         mean_kl = self._reduce_loss(kl, tensordict, reduction="mean")
@@ -129,17 +134,38 @@ class RLlibClipPPOLoss(ClipPPOLoss):
 
 
 def make_actor(env, group: str, model: ModelFactory) -> ProbabilisticActor:
-    """The group's shared policy as a TorchRL actor over ``(group, "observation")``."""
-    obs_shape = tuple(env.observation_spec[group, "observation"].shape[len(env.batch_size) + 1 :])
-    n_actions = env.full_action_spec[group, "action"].space.n
-    net = TensorDictModule(
-        model.actor(obs_shape, n_actions), in_keys=[(group, "observation")], out_keys=[(group, "logits")]
-    )
+    """The group's shared policy over ``(group, "observation")``, a TorchRL actor chosen by its action spec.
+
+    Discrete actions (``Categorical``) get a categorical policy over logits. Bounded continuous actions (a
+    PettingZoo ``Box``) get a ``TanhNormal`` squashed into the spec's bounds, its location from the network
+    and a learned state-independent log-std per action dimension (the scale starts at 1).
+    """
+    lead = len(env.batch_size) + 1  # batch dims and the group's agent dim
+    obs_shape = tuple(env.observation_spec[group, "observation"].shape[lead:])
+    spec = env.full_action_spec[group, "action"]
+    event = tuple(spec.shape[lead:])
+    if isinstance(spec, CategoricalSpec):
+        net = model.actor(obs_shape, spec.space.n)
+        params = {"logits": (group, "logits")}
+        distribution, kwargs = Categorical, {}
+    elif isinstance(spec, Bounded) and spec.domain == "continuous" and len(event) == 1:
+        net = nn.Sequential(model.actor(obs_shape, event[0]), AddStateIndependentNormalScale(event))
+        params = {"loc": (group, "loc"), "scale": (group, "scale")}
+        index = (0,) * lead
+        distribution = TanhNormal
+        kwargs = {"low": spec.space.low[index].clone(), "high": spec.space.high[index].clone()}
+    else:
+        raise ValueError(
+            f"group {group!r}: no policy for its action spec {type(spec).__name__} of shape {event}; "
+            "choices: Categorical (discrete actions) or Bounded continuous with one event dim (a Box)"
+        )
+    module = TensorDictModule(net, in_keys=[(group, "observation")], out_keys=list(params.values()))
     return ProbabilisticActor(
-        net,
-        in_keys={"logits": (group, "logits")},
+        module,
+        in_keys=params,
         out_keys=[(group, "action")],
-        distribution_class=Categorical,
+        distribution_class=distribution,
+        distribution_kwargs=kwargs,
         return_log_prob=True,
         log_prob_key=(group, "action_log_prob"),
     )
@@ -173,7 +199,6 @@ class GroupLearner:
         self.loss = RLlibClipPPOLoss(
             self.actor,
             self.critic,
-            logits_key=(group, "logits"),
             kl_coeff=algo.kl_coeff,
             kl_target=algo.kl_target,
             clip_epsilon=algo.clip_epsilon,

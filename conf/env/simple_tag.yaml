@@ -1,4 +1,7 @@
-# MPE simple_tag (mpe2 package) through TorchRL's PettingZoo wrapper: adversaries chase the agent.
+# MPE simple_tag (mpe2) through TorchRL's PettingZoo wrapper: 3 slower adversaries chase 1 faster agent
+# among 2 obstacles; 25-step episodes. Brings its PPO preset (algo=ppo_mpe); algo=... on the command line wins.
+defaults:
+  - override /algo@_global_.algo: ppo_mpe
 _target_: marl_sp.envs.make_env
 name: simple_tag
 backend: pettingzoo

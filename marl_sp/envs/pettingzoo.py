@@ -63,6 +63,29 @@ def make_parallel_env(name: str, **env_kwargs: Any):
         raise ValueError(f"PettingZoo env {name!r} rejected keyword(s) {sorted(env_kwargs)}: {err}") from err
 
 
+class PettingZooBatch(SerialEnv):
+    """``SerialEnv`` of identical ``PettingZooWrapper`` worlds that answers for the batch as one env.
+
+    A plain ``SerialEnv`` forwards attribute reads to its workers and returns one value per world (a list
+    of ``group_map`` dicts); every world here is built by the same function, so the batch has the one
+    ``group_map`` and episode length the native backend has.
+    """
+
+    def _first_world(self) -> PettingZooWrapper:
+        if self.is_closed:
+            self.start()
+        return self._envs[0]
+
+    @property
+    def group_map(self) -> dict[str, list[str]]:
+        return self._first_world().group_map
+
+    @property
+    def max_cycles(self) -> int | None:
+        """The episode length (``max_cycles``) of the PettingZoo env, None if it has none."""
+        return getattr(self._first_world()._env.unwrapped, "max_cycles", None)
+
+
 def make_pettingzoo_env(
     name: str,
     *,
@@ -73,7 +96,7 @@ def make_pettingzoo_env(
     use_mask: bool | None = None,
     **env_kwargs: Any,
 ) -> EnvBase:
-    """``num_envs`` stock ``PettingZooWrapper`` envs in a ``SerialEnv`` (batch size ``[num_envs]``)."""
+    """``num_envs`` stock ``PettingZooWrapper`` envs in a ``PettingZooBatch`` (batch size ``[num_envs]``)."""
     if use_mask is None:
         use_mask = name in MAGENT_ENVS and name not in IMMORTAL_ENVS
     make_parallel_env(name, **env_kwargs).close()  # fail here, in this process, on bad keywords
@@ -90,7 +113,7 @@ def make_pettingzoo_env(
                 device=device,
             )
 
-    env = SerialEnv(num_envs, make_one, device=device)
+    env = PettingZooBatch(num_envs, make_one, device=device)
     if seed is not None:
         env.set_seed(seed)
     return env

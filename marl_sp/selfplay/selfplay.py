@@ -66,15 +66,16 @@ class Role:
 class SelfPlayActor(TensorDictModuleBase):
     """A group's actor in collection: the current policy, and a frozen snapshot where ``frozen`` says.
 
-    Each network runs only on its own agents (one actor's worth of compute); their logits go through
-    the current actor's own TorchRL sampling module, so exploration settings apply as usual. The
-    ``(group, "frozen")`` flag goes into the batch so the learner can leave the snapshot's transitions out.
+    Each network runs only on its own agents (one actor's worth of compute); their distribution parameters
+    (logits, or a Gaussian's loc and scale) go through the current actor's own TorchRL sampling module, so
+    exploration settings apply as usual. The ``(group, "frozen")`` flag goes into the batch so the learner
+    can leave the snapshot's transitions out.
     """
 
     def __init__(self, group: str, current: TensorDictModuleBase) -> None:
         super().__init__()
         self.group = group
-        self.current = current  # a ProbabilisticActor: [logits network, sampling module]
+        self.current = current  # a ProbabilisticActor: [parameter network, sampling module]
         self.frozen_actor = copy.deepcopy(current).requires_grad_(False)
         self.in_keys = list(current.in_keys)
         self.out_keys = list(current.out_keys) + [(group, "frozen")]
@@ -85,25 +86,26 @@ class SelfPlayActor(TensorDictModuleBase):
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         g = self.group
-        obs = td.get((g, "observation"))
         agents = td.get(g).batch_size  # [..., n_agents], whatever the observation's shape
+        device = td.get((g, "observation")).device
         if self.frozen is None or not self.frozen.any():
             td = self.current(td)
-            td.set((g, "frozen"), torch.zeros(agents, dtype=torch.bool, device=obs.device))
+            td.set((g, "frozen"), torch.zeros(agents, dtype=torch.bool, device=device))
             return td
-        frozen = self.frozen.to(obs.device).expand(agents)
-        flat_obs, flat_frozen = obs.reshape(agents.numel(), *obs.shape[len(agents) :]), frozen.reshape(-1)
+        frozen = self.frozen.to(device).expand(agents)
+        current_net, frozen_net = self.current.module[0], self.frozen_actor.module[0]
+        flat = td.get(g).select(*[key[1:] for key in current_net.in_keys]).reshape(-1)
+        flat_frozen = frozen.reshape(-1)
         mine, theirs = (~flat_frozen).nonzero().squeeze(1), flat_frozen.nonzero().squeeze(1)
-        current_net, frozen_net = self.current.module[0].module, self.frozen_actor.module[0].module
+        own = current_net(TensorDict({g: flat[mine]}, batch_size=mine.shape))
         with torch.no_grad():
-            frozen_logits = frozen_net(flat_obs[theirs])
-        own_logits = current_net(flat_obs[mine])
-        logits = torch.empty(
-            flat_obs.shape[0], own_logits.shape[-1], dtype=own_logits.dtype, device=obs.device
-        )
-        logits[mine], logits[theirs] = own_logits, frozen_logits
-        td.set((g, "logits"), logits.reshape(*agents, -1))
-        td = self.current.module[1](td)  # sample actions and their log-probabilities from the logits
+            their = frozen_net(TensorDict({g: flat[theirs]}, batch_size=theirs.shape))
+        for key in current_net.out_keys:  # (group, "logits") or (group, "loc"), (group, "scale")
+            own_value = own.get(key)
+            value = own_value.new_empty(flat.shape[0], *own_value.shape[1:])
+            value[mine], value[theirs] = own_value, their.get(key)
+            td.set(key, value.reshape(*agents, *own_value.shape[1:]))
+        td = self.current.module[1](td)  # sample actions and their log-probabilities
         td.set((g, "frozen"), frozen.clone())
         return td
 
