@@ -285,17 +285,17 @@ def main(argv: list[str] | None = None) -> list[Path]:
         raise ValueError(
             f"cross-play is for adversarial_pursuit (predators vs prey), got env {env_cfg['name']!r}"
         )
-    env_cfg.update(num_envs=args.worlds, seed=args.seed, return_state=False, device="cpu")
+    # The native backend whatever the runs trained on: the same env step for step (tests/test_envs.py),
+    # much faster, and the greedy reference and the GIF read its engine.
+    env_cfg.update(num_envs=args.worlds, seed=args.seed, return_state=False, device="cpu", backend="magent")
     env = instantiate(OmegaConf.create(env_cfg))
     policies = {run.label: load_policies(run.path, env) for run in runs}
     predators = {label: p["predator"] for label, p in policies.items()}
     prey = {label: p["prey"] for label, p in policies.items()}
     if not args.no_references:
         predators["greedy (scripted)"] = GreedyPredator.for_env(env)
-        predators["random"] = UniformRandomPolicy(
-            "predator", env.full_action_spec["predator", "action"].space.n
-        )
-        prey["random"] = UniformRandomPolicy("prey", env.full_action_spec["prey", "action"].space.n)
+        predators["random"] = UniformRandomPolicy.for_env(env, "predator")
+        prey["random"] = UniformRandomPolicy.for_env(env, "prey")
     rows = cross_play(
         env, predators, prey, episodes_per_world=args.episodes, seed=args.seed, name=env_cfg["name"]
     )

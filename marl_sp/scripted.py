@@ -5,18 +5,28 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from torch import nn
+from torchrl.data import TensorSpec
 
 
 class UniformRandomPolicy(nn.Module):
-    """Uniformly random actions for one group (no parameters, nothing learned)."""
+    """Uniformly random actions for one group, drawn from its action spec (nothing learned).
 
-    def __init__(self, group: str, n_actions: int) -> None:
+    Discrete or continuous alike: the spec's own ``rand`` (uniform over the categories, or over a Box's
+    bounds), with torch's global RNG, so ``torch.manual_seed`` makes it repeatable. It acts on tensordicts of
+    the env's batch size, as ``env.rollout`` gives them.
+    """
+
+    def __init__(self, group: str, action_spec: TensorSpec) -> None:
         super().__init__()
-        self.group, self.n_actions = group, n_actions
+        self.group, self.action_spec = group, action_spec
+
+    @classmethod
+    def for_env(cls, env, group: str) -> UniformRandomPolicy:
+        return cls(group, env.full_action_spec[group, "action"])
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        obs = td.get((self.group, "observation"))
-        td.set((self.group, "action"), torch.randint(0, self.n_actions, obs.shape[:-3], device=obs.device))
+        device = td.get((self.group, "observation")).device
+        td.set((self.group, "action"), self.action_spec.rand().to(device))
         return td
 
 

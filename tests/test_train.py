@@ -48,7 +48,7 @@ def test_predators_learn_to_hunt_on_map_20(make_cfg, tmp_path):
     env = make_env("adversarial_pursuit", num_envs=4, seed=123, map_size=20)
     trained = load_policies(tmp_path, env)
     hunt = mean_records(play(env, trained, "adversarial_pursuit"))
-    random_predators = {**trained, "predator": UniformRandomPolicy("predator", 13)}
+    random_predators = {**trained, "predator": UniformRandomPolicy.for_env(env, "predator")}
     env.set_seed(123)
     baseline = mean_records(play(env, random_predators, "adversarial_pursuit"))
     print(f"trained: {hunt}\nrandom predators: {baseline}")
