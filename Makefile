@@ -57,6 +57,7 @@ test-all: install
 bench: install
 	$(PY) benchmarks/bench_env.py
 	$(PY) benchmarks/bench_train.py
+	$(PY) benchmarks/bench_pettingzoo.py
 
 # The paper's comparison scaled to ~40 minutes on 2 cores, its report and cross-play, into docs/results.
 reproduce: install

@@ -165,3 +165,17 @@ def evaluate_against_random(run_dir, cfg, group: str, episodes_per_world: int = 
         env.set_seed(123)
         results.append(mean_records(play(env, policies, cfg.env.name, episodes_per_world)))
     return results[0], results[1]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_config", ["simple_tag", "simple_tag_continuous"])
+def test_trained_adversaries_beat_random_ones_against_the_same_trained_prey(make_cfg, tmp_path, env_config):
+    # 20,000 env steps of ppo_mpe (both groups learn), then 40 seeded evaluation episodes; each collision
+    # with the prey gives every adversary +10, so the team return counts 30 per catch.
+    cfg = make_cfg(f"env={env_config}", "total_env_steps=20000", "checkpoint_every=100", "progress=false")
+    train(cfg, tmp_path)
+    trained, random = evaluate_against_random(tmp_path, cfg, "adversary")
+    print(f"{env_config}: trained {trained}\nrandom adversaries: {random}")
+    gain = trained["adversary/team_return"] - random["adversary/team_return"]
+    assert gain >= 15, "trained adversaries catch the trained prey clearly more often than random ones"
+    assert trained["adversary/team_return"] >= 2 * max(random["adversary/team_return"], 1.0)
