@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 
 import pytest
@@ -57,11 +58,21 @@ def test_each_mpe_config_trains_and_its_policies_play(make_cfg, tmp_path, env_co
 
 
 @pytest.mark.slow  # the stock wrapper steps 15 agents one by one: half a minute on 2 busy cores
-def test_adversarial_pursuit_trains_through_the_pettingzoo_backend(make_cfg, tmp_path):
-    cfg = make_cfg("env=adversarial_pursuit_pettingzoo", "experiment=smoke", "total_env_steps=200")
-    assert cfg.env.backend == "pettingzoo"
-    row = train(cfg, tmp_path)
-    assert row["env_steps"] == 200 and "predator/loss_objective" in row
+def test_adversarial_pursuit_trains_the_same_through_either_backend(make_cfg, tmp_path):
+    # same env step for step, same seeds: the same training run, metric for metric
+    rows = {}
+    for config in ("adversarial_pursuit", "adversarial_pursuit_pettingzoo"):
+        cfg = make_cfg(f"env={config}", "experiment=smoke", "total_env_steps=400")
+        train(cfg, tmp_path / config)
+        with (tmp_path / config / "metrics.csv").open() as f:
+            rows[config] = [
+                {k: v for k, v in row.items() if not k.endswith(("_s", "per_s"))} for row in csv.DictReader(f)
+            ]
+    assert make_cfg("env=adversarial_pursuit_pettingzoo").env.backend == "pettingzoo"
+    assert (
+        len(rows["adversarial_pursuit"]) == 2 and "predator/loss_objective" in rows["adversarial_pursuit"][0]
+    )
+    assert rows["adversarial_pursuit_pettingzoo"] == rows["adversarial_pursuit"]
 
 
 def continuous_batch(num_envs: int = 4, steps: int = 25):
@@ -168,11 +179,15 @@ def evaluate_against_random(run_dir, cfg, group: str, episodes_per_world: int = 
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("env_config", ["simple_tag", "simple_tag_continuous"])
-def test_trained_adversaries_beat_random_ones_against_the_same_trained_prey(make_cfg, tmp_path, env_config):
-    # 20,000 env steps of ppo_mpe (both groups learn), then 40 seeded evaluation episodes; each collision
-    # with the prey gives every adversary +10, so the team return counts 30 per catch.
-    cfg = make_cfg(f"env={env_config}", "total_env_steps=20000", "checkpoint_every=100", "progress=false")
+@pytest.mark.parametrize("env_config, env_steps", [("simple_tag", 30000), ("simple_tag_continuous", 20000)])
+def test_trained_adversaries_beat_random_ones_against_the_same_trained_prey(
+    make_cfg, tmp_path, env_config, env_steps
+):
+    # ppo_mpe, both groups learning, then 40 seeded evaluation episodes; each collision with the prey gives
+    # every adversary +10, so the team return counts 30 per catch.
+    cfg = make_cfg(
+        f"env={env_config}", f"total_env_steps={env_steps}", "checkpoint_every=100", "progress=false"
+    )
     train(cfg, tmp_path)
     trained, random = evaluate_against_random(tmp_path, cfg, "adversary")
     print(f"{env_config}: trained {trained}\nrandom adversaries: {random}")
