@@ -5,18 +5,15 @@
 (1) env steps/s of the real ``train`` loop (``env=simple_tag``, its ``ppo_mpe`` preset), split into
     collection and learning; (2) env steps/s of each layer with random actions: the PettingZoo parallel API
     alone, one stock ``PettingZooWrapper``, and the ``PettingZooBatch`` of 20 worlds the trainer steps;
-    (3) a profile of collection with the trained policy, its own time per function summed by where the
-    function lives: the MPE env, TorchRL's PettingZoo wrapper, the rest of TorchRL and tensordict (the
-    batched env, the collector, specs), the policy's torch modules, other.
+    (3) where a training env step's time goes: the MPE env itself, TorchRL's wrapper and SerialEnv over it,
+    the policy, the collector's own work and learning, from (1), (2) and a timed policy call.
 """
 
 from __future__ import annotations
 
 import argparse
-import cProfile
 import csv
 import json
-import pstats
 import tempfile
 import time
 import warnings
@@ -25,8 +22,8 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 from tensordict.nn import TensorDictSequential
-from torchrl.collectors import Collector
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from marl_sp.config import build
 from marl_sp.envs import make_env, make_parallel_env
@@ -35,18 +32,6 @@ from marl_sp.train import train
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 ENV = dict(num_good=1, num_adversaries=3, num_obstacles=2, max_cycles=25, continuous_actions=False)
-
-#: Where a profiled function's own time is counted, by the first matching fragment of its file path.
-PLACES = (
-    ("torchrl/envs/libs/pettingzoo", "TorchRL PettingZooWrapper"),
-    ("mpe2", "MPE env (mpe2, pettingzoo)"),
-    ("pettingzoo", "MPE env (mpe2, pettingzoo)"),
-    ("torch/nn", "policy (torch modules)"),
-    ("torch/distributions", "policy (torch modules)"),
-    ("torchrl", "TorchRL batched env, collector, specs"),
-    ("tensordict", "TorchRL batched env, collector, specs"),
-    ("numpy", "numpy"),
-)
 
 
 def config(*overrides: str):
@@ -108,39 +93,20 @@ def stock_wrapper() -> PettingZooWrapper:
         )
 
 
-def profile_collection(frames: int) -> dict:
-    """Own time per place while a Collector gathers ``frames`` env steps with the ppo_mpe policy."""
+def bench_policy(seconds: float) -> float:
+    """Seconds per call of the ppo_mpe policy (both groups' actors) on a batch of all the worlds."""
     cfg = config("env=simple_tag")
     algo, model = build(cfg.algo), build(cfg.model)
     env = make_env("simple_tag", backend="pettingzoo", num_envs=algo.num_envs, **ENV)
-    learners = [GroupLearner(env, g, model, algo) for g in env.group_map]
-    policy = TensorDictSequential(*[learner.actor for learner in learners])
-    collector = Collector(
-        env,
-        policy,
-        frames_per_batch=algo.frames_per_batch,
-        total_frames=-1,
-        auto_register_policy_transforms=False,
-    )
-    batches = iter(collector)
-    next(batches)
-    profiler = cProfile.Profile()
-    start = time.perf_counter()
-    profiler.enable()
-    for _ in range(max(1, frames // algo.frames_per_batch)):
-        next(batches)
-    profiler.disable()
-    wall = time.perf_counter() - start
-    collector.shutdown()
-    seconds: dict[str, float] = {}
-    for (path, _, _), (_, _, own, _, _) in pstats.Stats(profiler).stats.items():
-        place = next((name for fragment, name in PLACES if fragment in path), "other (Python, builtins)")
-        seconds[place] = seconds.get(place, 0.0) + own
-    total = sum(seconds.values())
-    return {
-        "env_steps_per_s_profiled": max(1, frames // algo.frames_per_batch) * algo.frames_per_batch / wall,
-        "share": {k: v / total for k, v in sorted(seconds.items(), key=lambda kv: -kv[1])},
-    }
+    policy = TensorDictSequential(*[GroupLearner(env, g, model, algo).actor for g in env.group_map])
+    td = env.reset()
+
+    @torch.no_grad()
+    def call():
+        with set_exploration_type(ExplorationType.RANDOM):
+            policy(td.clone())
+
+    return 1.0 / timed(call, seconds, 1)
 
 
 def main() -> None:
@@ -158,26 +124,42 @@ def main() -> None:
             make_env("simple_tag", backend="pettingzoo", num_envs=20, **ENV), args.seconds
         ),
     }
-    profile = profile_collection(frames=3000)
-    results = {"torch_threads": torch.get_num_threads(), "training": training, "layers": layers, **profile}
-
-    api, batch = (
-        layers["PettingZoo parallel API (1 world)"],
-        layers["PettingZooBatch (20 worlds, as trained)"],
+    policy_call_s = bench_policy(args.seconds)
+    # Seconds per env step of each part of a training iteration: the env itself (the parallel API), the
+    # wrapper and SerialEnv over it (random actions through PettingZooBatch, less the env), the policy
+    # (one call per step of all the worlds), the collector's own bookkeeping (the rest of collection),
+    # and learning (GAE and the PPO epochs).
+    api = layers["PettingZoo parallel API (1 world)"]
+    batched = layers["PettingZooBatch (20 worlds, as trained)"]
+    num_envs = build(config("env=simple_tag").algo).num_envs
+    per_step = {
+        "MPE env (PettingZoo parallel API)": 1 / api,
+        "TorchRL PettingZooWrapper and SerialEnv": 1 / batched - 1 / api,
+        "policy (both actors)": policy_call_s / num_envs,
+    }
+    per_step["collector's own work"] = max(
+        0.0, 1 / training["collect_env_steps_per_s"] - sum(per_step.values())
     )
+    per_step["learning (GAE, PPO epochs)"] = (
+        1 / training["env_steps_per_s"] - 1 / training["collect_env_steps_per_s"]
+    )
+    total = sum(per_step.values())
+    results = {
+        "torch_threads": torch.get_num_threads(),
+        "training": training,
+        "layers": layers,
+        "policy_call_s": policy_call_s,
+        "time_per_env_step_s": per_step,
+    }
     print(f"\nMPE simple_tag (4 agents), {results['torch_threads']} torch threads\n")
     print("| measurement | env steps/s |\n|---|---:|")
     print(f"| training end to end (ppo_mpe) | {training['env_steps_per_s']:,.0f} |")
-    print(
-        f"| collection alone, in training ({training['collect_share']:.0%} of the time) "
-        f"| {training['collect_env_steps_per_s']:,.0f} |"
-    )
+    print(f"| collection alone, in training | {training['collect_env_steps_per_s']:,.0f} |")
     for name, rate in layers.items():
         print(f"| {name}, random actions | {rate:,.0f} |")
-    print(f"\nthe wrapper and batching cost {1 - batch / api:.0%} of the stepping time with random actions\n")
-    print("| collection with the policy: own time in | share |\n|---|---:|")
-    for place, share in profile["share"].items():
-        print(f"| {place} | {share:.0%} |")
+    print("\n| where a training env step's time goes | µs | share |\n|---|---:|---:|")
+    for part, seconds in per_step.items():
+        print(f"| {part} | {seconds * 1e6:,.0f} | {seconds / total:.0%} |")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
     print(f"\nwritten to {args.out}")

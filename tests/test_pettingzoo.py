@@ -32,7 +32,13 @@ TINY_MPE = [
     "checkpoint_every=1",
     "progress=false",
 ]
-MPE_CONFIGS = ["simple_tag", "simple_spread", "simple_adversary", "simple_spread_continuous"]
+MPE_CONFIGS = [
+    "simple_tag",
+    "simple_tag_continuous",
+    "simple_spread",
+    "simple_spread_continuous",
+    "simple_adversary",
+]
 
 
 def test_pettingzoo_batch_answers_for_the_batch_like_the_native_env():
@@ -57,7 +63,6 @@ def test_each_mpe_config_trains_and_its_policies_play(make_cfg, tmp_path, env_co
     assert len(records) == 2 and set(records[0]) >= {f"{g}/team_return" for g in env.group_map}
 
 
-@pytest.mark.slow  # the stock wrapper steps 15 agents one by one: half a minute on 2 busy cores
 def test_adversarial_pursuit_trains_the_same_through_either_backend(make_cfg, tmp_path):
     # same env step for step, same seeds: the same training run, metric for metric
     rows = {}
