@@ -199,3 +199,22 @@ def test_trained_adversaries_beat_random_ones_against_the_same_trained_prey(
     gain = trained["adversary/team_return"] - random["adversary/team_return"]
     assert gain >= 15, "trained adversaries catch the trained prey clearly more often than random ones"
     assert trained["adversary/team_return"] >= 2 * max(random["adversary/team_return"], 1.0)
+
+
+def test_an_action_spec_without_a_policy_is_named_with_the_choices():
+    from types import SimpleNamespace
+
+    from torchrl.data import Composite, Unbounded
+
+    from marl_sp.ppo import make_actor
+
+    def group(**specs):
+        return Composite({"g": Composite(specs, shape=(1, 2))}, shape=(1,))
+
+    env = SimpleNamespace(
+        batch_size=torch.Size([1]),
+        observation_spec=group(observation=Unbounded(shape=(1, 2, 3))),
+        full_action_spec=group(action=Unbounded(shape=(1, 2, 4))),  # a Box without bounds
+    )
+    with pytest.raises(ValueError, match=r"'g'.*UnboundedContinuous.*choices: Categorical"):
+        make_actor(env, "g", MLP(hidden=[8]))
