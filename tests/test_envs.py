@@ -184,7 +184,7 @@ def test_episode_statistics_hold_adversarial_pursuit_identities():
 
 
 def test_uniform_random_play_matches_reference_hit_rate():
-    # ../shared/NOTES.md: random predators land about 3% of their attacks
+    # reference random play on map 20: predators land about 3% of their attacks
     env = make_env("adversarial_pursuit", num_envs=2, map_size=20, max_cycles=500, seed=1)
     stats = EpisodeStats.for_env(env, "adversarial_pursuit")
     collector = Collector(env, None, frames_per_batch=2 * 500, total_frames=2 * 500)
