@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import importlib
 import pkgutil
 import re
@@ -76,11 +77,11 @@ class PettingZooBatch(SerialEnv):
             self.start()
         return self._envs[0]
 
-    @property
+    @functools.cached_property
     def group_map(self) -> dict[str, list[str]]:
         return self._first_world().group_map
 
-    @property
+    @functools.cached_property
     def max_cycles(self) -> int | None:
         """The episode length (``max_cycles``) of the PettingZoo env, None if it has none."""
         return getattr(self._first_world()._env.unwrapped, "max_cycles", None)
