@@ -61,6 +61,7 @@ test-all: install  ## every test
 bench: install  ## speed of the env layer and the trainer, as ratios to baselines in the same run
 	$(PY) benchmarks/bench_env.py
 	$(PY) benchmarks/bench_train.py
+	$(PY) benchmarks/bench_pettingzoo.py
 
 # The paper's comparison scaled to ~40 minutes on 2 cores, its report and cross-play, into docs/results.
 reproduce: install  ## the paper's comparison at CPU scale, into docs/results
