@@ -9,19 +9,10 @@ from hydra import compose, initialize_config_dir
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
-# A tiny, fast training setup: map 20 (5 predators, 10 prey), 4 worlds of 50 steps per iteration.
-TINY = [
-    "env.map_size=20",
-    "env.max_cycles=100",
-    "algo.frames_per_batch=200",
-    "algo.rollout_fragment=50",
-    "algo.minibatch_size=512",
-    "algo.num_epochs=2",
-    "model.hidden=[64,64]",
-    "total_env_steps=1000",
-    "checkpoint_every=2",
-    "progress=false",
-]
+# The tests' training setup is the project's own smoke preset (conf/experiment/smoke.yaml: map 20 with 5
+# predators and 10 prey, 4 worlds of 50 steps per iteration, tiny networks, 1,000 env steps), so a user's
+# `experiment=smoke` and the tests run the same thing.
+TINY = ["experiment=smoke"]
 
 
 @pytest.fixture
