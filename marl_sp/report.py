@@ -20,6 +20,7 @@ from typing import Any
 import matplotlib
 import numpy as np
 from matplotlib.figure import Figure  # a bare Figure renders with Agg and leaves pyplot's state alone
+from matplotlib.ticker import FuncFormatter
 
 from marl_sp.run import Run, assign_labels, find_runs, selfplay_sizes, usable_runs
 
@@ -38,6 +39,7 @@ YLABELS = {
     "predator/team_return": "predator team return per episode",
 }
 STEPS_LABEL = "environment steps (all worlds)"
+ENDED = "episodes_this_iteration"  # episodes that ended in a row's iteration
 MAX_DEPTH = 3
 
 
@@ -75,11 +77,22 @@ def groups_of(runs: list[Run]) -> dict[str, list[Run]]:
 
 def valid(run: Run, metric: str) -> tuple[np.ndarray, np.ndarray]:
     """(env_steps, values) of a metric where it is not NaN; empty arrays when the run lacks it."""
-    values = run.metrics.get(metric)
-    if values is None:
+    if metric not in run.metrics:
         return np.array([]), np.array([])
+    values = episode_values(run, metric)
     keep = ~np.isnan(values)
     return run.env_steps[keep], values[keep]
+
+
+def episode_values(run: Run, metric: str) -> np.ndarray:
+    """An episode statistic's values, NaN in rows where no episode ended: such a row repeats the last
+    smoothed value and would draw flat steps. (Runs without the ``episodes_this_iteration`` column keep
+    every row.)"""
+    values = run.metrics[metric].astype(float, copy=True)
+    ended = run.metrics.get(ENDED)
+    if ended is not None:
+        values[~(ended > 0)] = np.nan
+    return values
 
 
 def has_metric(run: Run, metric: str) -> bool:
@@ -90,7 +103,7 @@ def aligned(runs: list[Run], metric: str) -> tuple[np.ndarray, np.ndarray]:
     """(steps, values[run, step]) on the env_steps all runs share (the common prefix when lengths differ)."""
     steps = reduce(np.intersect1d, [r.env_steps for r in runs])
     # dict lookup: the last row wins if a step repeats
-    rows = [dict(zip(r.env_steps.tolist(), r.metrics[metric].tolist(), strict=True)) for r in runs]
+    rows = [dict(zip(r.env_steps.tolist(), episode_values(r, metric).tolist(), strict=True)) for r in runs]
     return steps, np.array([[row[s] for s in steps.tolist()] for row in rows])
 
 
@@ -163,9 +176,21 @@ def summarize(runs: list[Run], thresholds: dict[str, float] | None = None) -> li
 # ---------------------------------------------------------------- figures
 
 
-def _colors(groups: list[str]) -> dict[str, Any]:
+#: Line style and marker per group, so that curves lying on one another stay distinguishable.
+LINE_STYLES = (("-", "o"), ("--", "s"), ("-.", "^"), (":", "D"))
+
+
+def _styles(groups: list[str]) -> dict[str, dict[str, Any]]:
+    """Colour, line style and marker per group (fixed by the group's place in the order)."""
     palette = matplotlib.colormaps["tab10"].colors
-    return {g: palette[i % len(palette)] for i, g in enumerate(groups)}
+    return {
+        g: {"color": palette[i % len(palette)], "ls": LINE_STYLES[i % 4][0], "marker": LINE_STYLES[i % 4][1]}
+        for i, g in enumerate(groups)
+    }
+
+
+def _thousands(axis: Any) -> None:
+    axis.set_major_formatter(FuncFormatter(lambda x, _: f"{x:,.0f}" if abs(x) >= 1000 else f"{x:g}"))
 
 
 def _style(ax: Any, title: str, ylabel: str) -> None:
@@ -173,14 +198,30 @@ def _style(ax: Any, title: str, ylabel: str) -> None:
     ax.set_xlabel(STEPS_LABEL)
     ax.set_ylabel(ylabel)
     ax.grid(True, alpha=0.3)
+    _thousands(ax.xaxis)
+    _thousands(ax.yaxis)
 
 
-def plot_band(ax: Any, runs: list[Run], metric: str, color: Any, label: str) -> None:
-    """Mean over runs, thick, with a ±1 std band."""
+def plot_band(ax: Any, runs: list[Run], metric: str, style: dict[str, Any], label: str) -> None:
+    """Mean over runs, thick, with a ±1 std band; a marker at every point where episodes ended."""
     steps, values = aligned(runs, metric)
     mean, std = nan_mean_std(values)
-    ax.plot(steps, mean, color=color, lw=2, label=label)
-    ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2, lw=0)
+    keep = ~np.isnan(mean)
+    steps, mean, std = steps[keep], mean[keep], std[keep]
+    markevery = max(1, len(steps) // 12)
+    ax.plot(
+        steps,
+        mean,
+        color=style["color"],
+        ls=style["ls"],
+        marker=style["marker"],
+        markevery=markevery,
+        ms=4,
+        lw=2,
+        label=label,
+        zorder=3,
+    )
+    ax.fill_between(steps, mean - std, mean + std, color=style["color"], alpha=0.15, lw=0)
 
 
 def plot_fig2(runs: list[Run], path: Path) -> Path:
@@ -189,14 +230,14 @@ def plot_fig2(runs: list[Run], path: Path) -> Path:
     if not metrics:
         raise ValueError(f"No run has {REWARD} or {HITS}; nothing to plot")
     groups = groups_of(runs)
-    colors = _colors(list(groups))
+    styles = _styles(list(groups))
     fig = Figure(figsize=(7 * len(metrics), 5), layout="constrained")
     for i, metric in enumerate(metrics):
         ax = fig.add_subplot(1, len(metrics), i + 1)
         for g, members in groups.items():
             having = [r for r in members if metric in r.metrics]
             if having:
-                plot_band(ax, having, metric, colors[g], f"{g}, n={len(having)} seeds")
+                plot_band(ax, having, metric, styles[g], f"{g}, n={len(having)} seeds")
         _style(ax, TITLES[metric], YLABELS[metric])
         ax.legend(fontsize=8)
     fig.suptitle("Mean over seeds, shaded ±1 std (population)", fontsize=9)
@@ -208,16 +249,17 @@ def plot_fig3(runs: list[Run], path: Path, metric: str = REWARD) -> Path:
     """One panel per group: each trial thin, their mean thick, ±1 std shaded."""
     groups = {g: [r for r in rs if metric in r.metrics] for g, rs in groups_of(runs).items()}
     groups = {g: rs for g, rs in groups.items() if rs}
-    colors = _colors(list(groups))
+    styles = _styles(list(groups))
     ncols = min(3, len(groups))
     nrows = math.ceil(len(groups) / ncols)
     fig = Figure(figsize=(5 * ncols, 3.8 * nrows), layout="constrained")
     axes = fig.subplots(nrows, ncols, sharey=True, squeeze=False).ravel()
     for i, (ax, (g, members)) in enumerate(zip(axes, groups.items(), strict=False)):
-        for r in members:
-            ax.plot(r.env_steps, r.metrics[metric], color=colors[g], lw=0.8, alpha=0.5)
-        plot_band(ax, members, metric, colors[g], "mean ± std")
-        ax.plot([], [], color=colors[g], lw=0.8, alpha=0.5, label=f"trials (n={len(members)})")
+        for r in members:  # each trial dark and thin over the band, the mean bold in the group's colour
+            steps, values = valid(r, metric)
+            ax.plot(steps, values, color="0.25", lw=0.9, alpha=0.8, zorder=2)
+        plot_band(ax, members, metric, styles[g], "mean ± std")
+        ax.plot([], [], color="0.25", lw=0.9, alpha=0.8, label=f"trials (n={len(members)})")
         _style(ax, g, YLABELS[metric])
         # axis labels on the outer panels only; x ticks stay on all, as a last row may be short
         ax.set_ylabel(YLABELS[metric] if i % ncols == 0 else "")
@@ -236,7 +278,7 @@ def plot_menagerie_size(runs: list[Run], path: Path, metric: str = REWARD) -> Pa
     ax = fig.add_subplot()
     selfplay = [r for r in runs if r.scheme != "none" and r.size is not None and has_metric(r, metric)]
     labels = list(dict.fromkeys(r.label for r in selfplay))
-    colors = _colors(list(dict.fromkeys(r.label for r in runs)))  # the colours fig2 gives these labels
+    styles = _styles(list(dict.fromkeys(r.label for r in runs)))  # the styles fig2 gives these labels
     for label in labels:
         by_size: dict[int, list[float]] = {}
         for r in selfplay:
@@ -245,7 +287,7 @@ def plot_menagerie_size(runs: list[Run], path: Path, metric: str = REWARD) -> Pa
         sizes = sorted(by_size)
         stats = [_mean_std(by_size[s]) for s in sizes]
         means, stds = zip(*stats, strict=True)
-        ax.errorbar(sizes, means, yerr=stds, color=colors[label], marker="o", capsize=4, label=label)
+        ax.errorbar(sizes, means, yerr=stds, capsize=4, label=label, **styles[label])
     baseline = [float(valid(r, metric)[1][-1]) for r in runs if r.scheme == "none" and has_metric(r, metric)]
     if baseline:
         mean, std = _mean_std(baseline)
@@ -256,6 +298,7 @@ def plot_menagerie_size(runs: list[Run], path: Path, metric: str = REWARD) -> Pa
     ax.set_xlabel("menagerie size (snapshots)")
     ax.set_ylabel(YLABELS[metric])
     ax.grid(True, alpha=0.3)
+    _thousands(ax.yaxis)
     ax.legend(fontsize=8)
     fig.savefig(path, dpi=120)
     return path
