@@ -11,28 +11,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
+from common import bench_parallel_api, timed  # benchmarks/common.py
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from torchrl.modules import ProbabilisticActor
 
 from marl_sp.envs import make_env, make_parallel_env
-
-
-def timed(step_fn, seconds: float, steps_per_call: int) -> float:
-    """Env steps per second of ``step_fn`` called for about ``seconds`` (after one warm-up call)."""
-    step_fn()
-    calls, start = 0, time.perf_counter()
-    while (elapsed := time.perf_counter() - start) < seconds:
-        step_fn()
-        calls += 1
-    return calls * steps_per_call / elapsed
 
 
 def bench_raw_engine(map_size: int, seconds: float) -> float:
@@ -54,19 +44,6 @@ def bench_raw_engine(map_size: int, seconds: float) -> float:
         engine.clear_dead()
         frames[0] += 1
         if frames[0] % world.max_cycles == 0:
-            world.reset()
-
-    return timed(step, seconds, 1)
-
-
-def bench_pettingzoo_api(map_size: int, seconds: float) -> float:
-    world = make_parallel_env("adversarial_pursuit", map_size=map_size)
-    world.reset(seed=0)
-    spaces = {a: world.action_space(a) for a in world.possible_agents}
-
-    def step():
-        world.step({a: spaces[a].sample() for a in world.agents})
-        if not world.agents:
             world.reset()
 
     return timed(step, seconds, 1)
@@ -131,7 +108,10 @@ def main() -> None:
 
     rows = [
         ("(a) raw MAgent2 engine loop", bench_raw_engine(args.map_size, args.seconds)),
-        ("(b) PettingZoo parallel API", bench_pettingzoo_api(args.map_size, args.seconds)),
+        (
+            "(b) PettingZoo parallel API",
+            bench_parallel_api("adversarial_pursuit", args.seconds, map_size=args.map_size),
+        ),
         ("(c) TorchRL stock PettingZooWrapper", bench_stock_wrapper(args.map_size, args.seconds)),
     ]
     for num_envs in (1, 8, 16):

@@ -15,12 +15,11 @@ import argparse
 import csv
 import json
 import tempfile
-import time
 import warnings
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
+from common import bench_parallel_api, config, timed  # benchmarks/common.py
 from tensordict.nn import TensorDictSequential
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -30,22 +29,7 @@ from marl_sp.envs import make_env, make_parallel_env
 from marl_sp.ppo import GroupLearner
 from marl_sp.train import train
 
-CONF = str(Path(__file__).resolve().parents[1] / "conf")
 ENV = dict(num_good=1, num_adversaries=3, num_obstacles=2, max_cycles=25, continuous_actions=False)
-
-
-def config(*overrides: str):
-    with initialize_config_dir(config_dir=CONF, version_base=None):
-        return compose(config_name="config", overrides=list(overrides))
-
-
-def timed(step_fn, seconds: float, steps_per_call: int) -> float:
-    step_fn()
-    calls, start = 0, time.perf_counter()
-    while (elapsed := time.perf_counter() - start) < seconds:
-        step_fn()
-        calls += 1
-    return calls * steps_per_call / elapsed
 
 
 def bench_training(iterations: int) -> dict:
@@ -61,19 +45,6 @@ def bench_training(iterations: int) -> dict:
         "collect_share": collect / (collect + learn),
         "iterations_timed": len(rows),
     }
-
-
-def bench_parallel_api(seconds: float) -> float:
-    world = make_parallel_env("simple_tag", **ENV)
-    world.reset(seed=0)
-    spaces = {a: world.action_space(a) for a in world.possible_agents}
-
-    def step():
-        world.step({a: spaces[a].sample() for a in world.agents})
-        if not world.agents:
-            world.reset()
-
-    return timed(step, seconds, 1)
 
 
 def bench_torchrl(env, seconds: float) -> float:
@@ -118,7 +89,7 @@ def main() -> None:
     torch.manual_seed(0)
     training = bench_training(args.iterations)
     layers = {
-        "PettingZoo parallel API (1 world)": bench_parallel_api(args.seconds),
+        "PettingZoo parallel API (1 world)": bench_parallel_api("simple_tag", args.seconds, **ENV),
         "stock PettingZooWrapper (1 world)": bench_torchrl(stock_wrapper(), args.seconds),
         "PettingZooBatch (20 worlds, as trained)": bench_torchrl(
             make_env("simple_tag", backend="pettingzoo", num_envs=20, **ENV), args.seconds

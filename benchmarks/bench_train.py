@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
+from common import config  # benchmarks/common.py
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 
@@ -29,13 +29,6 @@ from marl_sp.envs import make_env
 from marl_sp.ppo import GroupLearner
 from marl_sp.selfplay import SelfPlayActor
 from marl_sp.train import train
-
-CONF = str(Path(__file__).resolve().parents[1] / "conf")
-
-
-def config(*overrides: str):
-    with initialize_config_dir(config_dir=CONF, version_base=None):
-        return compose(config_name="config", overrides=list(overrides))
 
 
 def bench_ppo_fast(device: str, iterations: int) -> dict:
