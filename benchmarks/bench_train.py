@@ -137,7 +137,7 @@ def bench_minibatch_sizes(device: str, sizes=(128, 1024, 4096), seconds: float =
 def bench_selfplay_collection(device: str, seconds: float) -> dict:
     env, algo, learners, _ = learners_and_batch("ppo_fast", device, frames=1000)
     rates = {}
-    selfplay_actor = SelfPlayActor("predator", learners["predator"].actor)
+    selfplay_actor = SelfPlayActor("predator", learners["predator"].policy)
     frozen = torch.zeros(env.batch_size[0], 25, dtype=torch.bool)
     frozen[:, ::2] = True  # half the predators of every world play the frozen snapshot
     for name, predator in (("none", learners["predator"].actor), ("frozen_snapshot", selfplay_actor)):

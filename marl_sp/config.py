@@ -2,11 +2,12 @@
 allowed; and the one way objects are built from a configuration (``build``).
 
 Every key has a type: the top-level keys' from ``RunSettings``, a group's from the signature of the
-class or function its ``_target_`` names (``PPOSettings``, ``MLP``, ``Role``, the gates, the samplers,
-``make_env`` and, for MAgent2 envs, the env's own keywords and their defaults). Ranges are checked by the
-classes themselves when they are built (their ``__post_init__``/``__init__``) and here for what no class
-owns. A stored configuration (a checkpoint's, on resume and in evaluate) is data: ``check_targets``
-allows only ``_target_``s among this project's own classes, so nothing it names runs.
+class or function its ``_target_`` names (``PPOSettings``, ``MLP``, the roles, the gates, the samplers,
+``make_env`` and, for MAgent2 envs, the env's own keywords and their defaults); the self-play scheme's
+own keys' from ``SelfPlaySettings``. Ranges are checked by the classes themselves when they are built
+(their ``__post_init__``/``__init__``) and here for what no class owns. A stored configuration (a
+checkpoint's, on resume and in evaluate) is data: ``check_targets`` allows only ``_target_``s among this
+project's own classes, so nothing it names runs.
 """
 
 from __future__ import annotations
@@ -107,24 +108,14 @@ def check_env(env: DictConfig) -> None:
 
 
 def check_selfplay_config(sp: DictConfig) -> None:
-    """The self-play scheme: its groups, sizes and the gate, sampler and role it names."""
-    check_value("selfplay.name", sp.get("name"), str)
-    groups = sp.get("groups") or []
-    check_value("selfplay.groups", groups, list[str] | str)
-    groups = [groups] if isinstance(groups, str) else list(groups)
-    if sp.name != "none" and not groups:
-        raise ValueError(
-            f"selfplay.groups=[] under selfplay={sp.name}: must name at least one group that self-plays "
-            "(or use selfplay=none)"
-        )
-    if len(set(groups)) < len(groups):
-        raise ValueError(f"selfplay.groups={groups}: must name each group once")
-    if not groups:
+    """The self-play scheme: its own keys (``SelfPlaySettings``), and the gate, sampler and role it names."""
+    from marl_sp.selfplay.selfplay import SelfPlaySettings
+
+    node = OmegaConf.to_container(sp, resolve=True)
+    check_node(node, SelfPlaySettings, "selfplay.")
+    settings = SelfPlaySettings.from_config(node)
+    if not settings.groups:
         return
-    for key in ("size", "reward_window"):
-        if sp.get(key) is not None:
-            check_value(f"selfplay.{key}", sp[key], int)
-            _at_least(f"selfplay.{key}", sp[key], 1)
     for part in ("gate", "sampler", "role"):
         if sp.get(part) is not None:
             check_node(sp[part], _target(sp[part]), f"selfplay.{part}.")
@@ -288,10 +279,12 @@ def check_selfplay(cfg: DictConfig, selfplay: dict, train_groups: list[str]) -> 
             f"selfplay.groups {idle} do not learn (train_groups: {train_groups}): nothing to self-play"
         )
     workers = cfg.collector.num_workers
-    if workers != 1 and any(sp.role.name != "restart" for sp in selfplay.values()):
+    freezing = [sp.role for sp in selfplay.values() if sp.role.freezes_agents]
+    if workers != 1 and freezing:
         raise ValueError(
-            f"collector.num_workers={workers} works with selfplay=none or selfplay/role=restart only: "
-            "frozen snapshots choose their agents in the main process"
+            f"collector.num_workers={workers} works with selfplay=none or a role that freezes no agents "
+            f"(selfplay/role=restart) only, not selfplay/role={freezing[0].name}: frozen snapshots choose "
+            "their agents in the main process"
         )
 
 

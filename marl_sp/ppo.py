@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.nn.distributions import AddStateIndependentNormalScale
 from torch import nn
 from torch.distributions import Categorical, kl_divergence
@@ -139,7 +139,25 @@ class RLlibClipPPOLoss(ClipPPOLoss):
             self.kl_coeff.mul_(0.5)
 
 
-def make_actor(env, group: str, model: ModelFactory) -> ProbabilisticActor:
+@dataclass
+class GroupPolicy:
+    """A group's shared policy with its parts named, so that nobody indexes into the actor.
+
+    ``network`` maps observations to the distribution's parameters (logits, or a Gaussian's loc and scale);
+    ``sampling`` draws actions and their log-probabilities from them; ``actor`` is the two in sequence, the
+    TorchRL actor that collects and that the loss trains.
+    """
+
+    network: TensorDictModule
+    sampling: TensorDictModuleBase
+    actor: ProbabilisticActor
+
+    def to(self, device) -> GroupPolicy:
+        self.actor.to(device)  # in place: the network and the sampling module are its submodules
+        return self
+
+
+def make_policy(env, group: str, model: ModelFactory) -> GroupPolicy:
     """The group's shared policy over ``(group, "observation")``, a TorchRL actor chosen by its action spec.
 
     Discrete actions (``Categorical``) get a categorical policy over logits. Bounded continuous actions (a
@@ -165,9 +183,9 @@ def make_actor(env, group: str, model: ModelFactory) -> ProbabilisticActor:
             f"group {group!r}: no policy for its action spec {type(spec).__name__} of shape {event}; "
             "choices: Categorical (discrete actions) or Bounded continuous with one event dim (a Box)"
         )
-    module = TensorDictModule(net, in_keys=[(group, "observation")], out_keys=list(params.values()))
-    return ProbabilisticActor(
-        module,
+    network = TensorDictModule(net, in_keys=[(group, "observation")], out_keys=list(params.values()))
+    actor = ProbabilisticActor(
+        network,
         in_keys=params,
         out_keys=[(group, "action")],
         distribution_class=distribution,
@@ -175,6 +193,13 @@ def make_actor(env, group: str, model: ModelFactory) -> ProbabilisticActor:
         return_log_prob=True,
         log_prob_key=(group, "action_log_prob"),
     )
+    # ProbabilisticActor builds its sampling module itself, after the network: name it here, once
+    return GroupPolicy(network=network, sampling=actor.module[-1], actor=actor)
+
+
+def make_actor(env, group: str, model: ModelFactory) -> ProbabilisticActor:
+    """The group's shared policy as one TorchRL actor (``make_policy(...).actor``)."""
+    return make_policy(env, group, model).actor
 
 
 def make_critic(env, group: str, model: ModelFactory) -> TensorDictModule:
@@ -200,7 +225,8 @@ class GroupLearner:
         self.n_agents = len(env.group_map[group])
         algo.check_minibatch(group, self.n_agents)
         self.centralised = model.critic == "centralised"
-        self.actor = make_actor(env, group, model).to(device)
+        self.policy = make_policy(env, group, model).to(device)
+        self.actor = self.policy.actor
         self.critic = make_critic(env, group, model).to(device)
         self.loss = RLlibClipPPOLoss(
             self.actor,
@@ -409,7 +435,7 @@ class GroupLearner:
             if not torch.isfinite(p).all()
         ]
         if not bad:
-            net = self.actor.module[0]  # the ProbabilisticActor's distribution-parameter network
+            net = self.policy.network
             last = batch[:, -1].select(*self.critic.in_keys, strict=False).clone()
             outputs = [
                 net(batch.select(*net.in_keys, strict=False).clone()).select(*net.out_keys),

@@ -19,7 +19,6 @@ import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
-from tensordict.nn import TensorDictSequential
 from torchrl.checkpoint import GlobalRNGState, StopOnSignal
 from tqdm import tqdm
 
@@ -30,7 +29,7 @@ from marl_sp.envs.stats import EpisodeStats, mean_records
 from marl_sp.loggers import CSVLogger
 from marl_sp.ppo import GroupLearner
 from marl_sp.run import EXIT_STOPPED, RunDir
-from marl_sp.selfplay.selfplay import make_selfplay
+from marl_sp.selfplay.selfplay import collection_policy, make_selfplay
 
 
 class RunStopped(Exception):
@@ -82,18 +81,18 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
     env = build(cfg.env, num_envs=algo.num_envs, seed=env_seed, return_state=model.uses_state)
     train_groups = resolve_train_groups(cfg, env)
     learners = {g: GroupLearner(env, g, model, algo, device=cfg.device) for g in env.group_map}
-    actors = {g: learner.actor for g, learner in learners.items()}
+    policies = {g: learner.policy for g, learner in learners.items()}
     selfplay = make_selfplay(
         cfg.selfplay,
         env,
-        actors,
+        policies,
         num_envs=algo.num_envs,
         episode_length=cfg.env.get("max_cycles"),
         run_dir=run.path,
         seed=cfg.seed,
     )
     check_selfplay(cfg, selfplay, train_groups)
-    policy = TensorDictSequential(*actors.values())
+    policy = collection_policy(policies, selfplay)
     stats = EpisodeStats.for_env(env, cfg.env.name, cfg.env.get("tag_penalty", -0.2))
     recent = deque(maxlen=algo.num_envs)  # episodes behind each row's means, as RLlib smooths
     counters = {"iteration": 0, "env_steps": 0, "agent_steps": 0, "wall_s": 0.0}

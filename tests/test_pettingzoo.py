@@ -116,7 +116,7 @@ def test_box_actions_get_a_tanh_normal_policy_within_the_bounds():
 
 def test_a_frozen_snapshot_sets_the_gaussian_of_its_own_agents_only():
     env, learner, batch = continuous_batch(num_envs=2, steps=5)
-    actor = SelfPlayActor("agent", learner.actor)
+    actor = SelfPlayActor("agent", learner.policy)
     with torch.no_grad():
         for p in actor.frozen_actor.parameters():
             p.zero_()  # the snapshot: loc 0, scale 1 whatever the observation
@@ -126,7 +126,7 @@ def test_a_frozen_snapshot_sets_the_gaussian_of_its_own_agents_only():
     loc, scale, frozen = td["agent", "loc"], td["agent", "scale"], td["agent", "frozen"]
     assert torch.equal(frozen, actor.frozen)
     assert (loc[frozen] == 0).all() and torch.allclose(scale[frozen], torch.ones(2, 5))
-    current = learner.actor.module[0](start.clone())
+    current = learner.policy.network(start.clone())
     torch.testing.assert_close(loc[~frozen], current["agent", "loc"][~frozen])
 
 

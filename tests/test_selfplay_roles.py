@@ -12,7 +12,16 @@ from torchrl.collectors import Collector
 from marl_sp.envs import make_env
 from marl_sp.models import MLP
 from marl_sp.ppo import GroupLearner, PPOSettings
-from marl_sp.selfplay import MaxRewardGate, Role, SelfPlay, SelfPlayActor, UniformSampler
+from marl_sp.selfplay import (
+    MaxRewardGate,
+    Opponents,
+    Restart,
+    Role,
+    SelfPlay,
+    SelfPlayActor,
+    Teammates,
+    UniformSampler,
+)
 from marl_sp.train import train
 
 NUM_ENVS, T = 4, 50
@@ -23,7 +32,7 @@ def setup(role: Role, tmp_path):
     env = make_env("adversarial_pursuit", num_envs=NUM_ENVS, map_size=20, max_cycles=100)
     algo = PPOSettings(frames_per_batch=NUM_ENVS * T, rollout_fragment=T, minibatch_size=64, num_epochs=1)
     learners = {g: GroupLearner(env, g, MLP(hidden=[32]), algo) for g in env.group_map}
-    actor = SelfPlayActor("predator", learners["predator"].actor)
+    actor = SelfPlayActor("predator", learners["predator"].policy)
     sp = SelfPlay(
         "predator",
         actor,
@@ -54,7 +63,7 @@ def set_policy_to_one_action(actor_module, action: int):
 
 
 def test_teammates_snapshot_plays_frozen_and_only_current_agents_train(tmp_path):
-    env, learners, actor, sp, batches = setup(Role("teammates", frozen_share=0.4), tmp_path)
+    env, learners, actor, sp, batches = setup(Teammates(frozen_share=0.4), tmp_path)
     sp.start(iteration=0)  # the menagerie holds the initial policy, sampled for the teammates
     set_policy_to_one_action(actor.frozen_actor, 2)  # frozen agents stay
     set_policy_to_one_action(actor.current, 0)  # current agents move up
@@ -79,7 +88,7 @@ def test_teammates_snapshot_plays_frozen_and_only_current_agents_train(tmp_path)
 
 
 def test_snapshot_parameters_stay_bit_identical_while_training_goes_on(tmp_path):
-    env, learners, actor, sp, batches = setup(Role("teammates", frozen_share=0.4), tmp_path)
+    env, learners, actor, sp, batches = setup(Teammates(frozen_share=0.4), tmp_path)
     sp.start(iteration=0)
     first_seen = {}
     for iteration in range(1, 5):
@@ -98,7 +107,7 @@ def test_snapshot_parameters_stay_bit_identical_while_training_goes_on(tmp_path)
 
 
 def test_restart_starts_the_iteration_from_exactly_the_sampled_snapshot(tmp_path):
-    env, learners, actor, sp, batches = setup(Role("restart", frozen_share=0.0, resample_every=2), tmp_path)
+    env, learners, actor, sp, batches = setup(Restart(resample_every=2), tmp_path)
     sp.start(iteration=0)
     for iteration in (1, 2):
         batch = next(batches)
@@ -115,7 +124,7 @@ def test_restart_starts_the_iteration_from_exactly_the_sampled_snapshot(tmp_path
 
 
 def test_opponents_train_the_group_only_on_the_worlds_it_played(tmp_path):
-    env, learners, actor, sp, batches = setup(Role("opponents", frozen_share=0.5), tmp_path)
+    env, learners, actor, sp, batches = setup(Opponents(frozen_share=0.5), tmp_path)
     sp.start(iteration=0)
     batch = next(batches)
     frozen = batch["predator", "frozen"]  # [worlds, T, agents]
@@ -201,7 +210,7 @@ def test_menagerie_snapshots_are_the_parameters_that_collected_and_survive_resum
 
 
 def test_a_draw_evicted_before_the_checkpoint_still_plays_after_resume(tmp_path):
-    role = Role("opponents", frozen_share=0.5, resample_every=100)
+    role = Opponents(frozen_share=0.5, resample_every=100)
     env, learners, actor, sp, batches = setup(role, tmp_path)
     sp.start(iteration=0)  # draws the initial policy (id 0), which stays the draw for 100 iterations
     drawn = sp.sampled.params.clone()

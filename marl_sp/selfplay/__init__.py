@@ -1,8 +1,11 @@
 """Self-play in Hernandez et al.'s terms: a ``Menagerie`` of past policies, a sampling distribution
-(``Sampler``) that picks which past policy plays, and a gate (``Gate``) that curates the menagerie."""
+(``Sampler``) that picks which past policy plays, a gate (``Gate``) that curates the menagerie, and the
+``Role`` in which the sampled policy plays."""
 
+from marl_sp.selfplay.actor import SelfPlayActor
 from marl_sp.selfplay.gates import FIFOGate, Gate, MaxRewardGate, RewardMarginGate
 from marl_sp.selfplay.menagerie import Menagerie, Snapshot
+from marl_sp.selfplay.roles import FrozenRole, Opponents, Restart, Role, Teammates
 from marl_sp.selfplay.samplers import (
     DeltaUniformSampler,
     LatestRatioSampler,
@@ -11,23 +14,29 @@ from marl_sp.selfplay.samplers import (
     Sampler,
     UniformSampler,
 )
-from marl_sp.selfplay.selfplay import ROLES, Role, SelfPlay, SelfPlayActor
+from marl_sp.selfplay.selfplay import SelfPlay, SelfPlaySettings, collection_policy, make_selfplay
 
 __all__ = [
-    "ROLES",
     "DeltaUniformSampler",
     "FIFOGate",
+    "FrozenRole",
     "Gate",
     "LatestRatioSampler",
     "LatestSampler",
     "MaxRewardGate",
     "Menagerie",
+    "Opponents",
     "PFSPSampler",
+    "Restart",
     "RewardMarginGate",
     "Role",
     "Sampler",
     "SelfPlay",
     "SelfPlayActor",
+    "SelfPlaySettings",
     "Snapshot",
+    "Teammates",
     "UniformSampler",
+    "collection_policy",
+    "make_selfplay",
 ]

@@ -8,105 +8,33 @@ Per iteration, around the usual collect-and-update step of that group:
 3. the group learns from the transitions of its current policy only;
 4. every ``resample_every`` iterations the sampler draws the past policy for the next ones.
 
-How the sampled policy plays (``role``):
+How the sampled policy plays is its ``Role``'s (``roles.py``: teammates, opponents, restart).
 
-- ``teammates``: a ``frozen_share`` of the group's agents in every world act with it;
-- ``restart``: the current policy's parameters are replaced by it, and training continues from there;
-- ``opponents``: in a ``frozen_share`` of the worlds the whole group acts with it, so the other groups
-  learn against it; the current policy learns only from the worlds it plays in.
+Nothing here changes the caller's actors: ``make_selfplay`` returns one ``SelfPlay`` per self-playing group,
+each with its own ``SelfPlayActor`` around that group's policy, and ``collection_policy`` composes the
+policy that collects from them, so the wiring cannot be done in an order that loses the frozen agents.
 """
 
 from __future__ import annotations
 
-import copy
 import math
 from collections import deque
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
 
-from marl_sp.ppo import current_policy_steps
+from marl_sp.ppo import GroupPolicy, current_policy_steps
 from marl_sp.run import RunDir, append_jsonl
+from marl_sp.selfplay.actor import SelfPlayActor
 from marl_sp.selfplay.gates import Gate
 from marl_sp.selfplay.menagerie import Menagerie, Snapshot
+from marl_sp.selfplay.roles import Role
 from marl_sp.selfplay.samplers import Sampler
-
-ROLES = ("teammates", "restart", "opponents")
-
-
-@dataclass
-class Role:
-    """How a sampled snapshot plays; ``conf/selfplay/role/``."""
-
-    name: str = "teammates"
-    frozen_share: float = 0.5
-    resample_every: int = 1
-
-    def __post_init__(self) -> None:
-        if self.name not in ROLES:
-            raise ValueError(f"Unknown selfplay role {self.name!r}; choices: {list(ROLES)}")
-        if not 0.0 < self.frozen_share < 1.0 and self.name != "restart":
-            raise ValueError(f"selfplay.role.frozen_share must lie in (0, 1), got {self.frozen_share}")
-        if not isinstance(self.resample_every, int) or self.resample_every < 1:
-            raise ValueError(
-                f"selfplay.role.resample_every must be an integer >= 1, got {self.resample_every!r}"
-            )
-        if self.name == "restart" and self.resample_every < 2:
-            raise ValueError(
-                "selfplay.role=restart needs resample_every >= 2: a policy restarted every iteration is "
-                "never itself evaluated, so the gate would only ever see snapshots it already holds"
-            )
-
-
-class SelfPlayActor(TensorDictModuleBase):
-    """A group's actor in collection: the current policy, and a frozen snapshot where ``frozen`` says.
-
-    Each network runs only on its own agents (one actor's worth of compute); their distribution parameters
-    (logits, or a Gaussian's loc and scale) go through the current actor's own TorchRL sampling module, so
-    exploration settings apply as usual. The ``(group, "frozen")`` flag goes into the batch so the learner
-    can leave the snapshot's transitions out.
-    """
-
-    def __init__(self, group: str, current: TensorDictModuleBase) -> None:
-        super().__init__()
-        self.group = group
-        self.current = current  # a ProbabilisticActor: [parameter network, sampling module]
-        self.frozen_actor = copy.deepcopy(current).requires_grad_(False)
-        self.in_keys = list(current.in_keys)
-        self.out_keys = list(current.out_keys) + [(group, "frozen")]
-        self.frozen: torch.Tensor | None = None  # [num_envs, n_agents] bool, or None: nobody frozen
-
-    def load_snapshot(self, snapshot: Snapshot) -> None:
-        TensorDict.from_module(self.frozen_actor).data.copy_(snapshot.params)
-
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
-        g = self.group
-        agents = td.get(g).batch_size  # [..., n_agents], whatever the observation's shape
-        device = td.get((g, "observation")).device
-        if self.frozen is None or not self.frozen.any():
-            td = self.current(td)
-            td.set((g, "frozen"), torch.zeros(agents, dtype=torch.bool, device=device))
-            return td
-        frozen = self.frozen.to(device).expand(agents)
-        current_net, frozen_net = self.current.module[0], self.frozen_actor.module[0]
-        flat = td.get(g).select(*[key[1:] for key in current_net.in_keys]).reshape(-1)
-        flat_frozen = frozen.reshape(-1)
-        mine, theirs = (~flat_frozen).nonzero().squeeze(1), flat_frozen.nonzero().squeeze(1)
-        own = current_net(TensorDict({g: flat[mine]}, batch_size=mine.shape))
-        with torch.no_grad():
-            their = frozen_net(TensorDict({g: flat[theirs]}, batch_size=theirs.shape))
-        for key in current_net.out_keys:  # (group, "logits") or (group, "loc"), (group, "scale")
-            own_value = own.get(key)
-            value = own_value.new_empty(flat.shape[0], *own_value.shape[1:])
-            value[mine], value[theirs] = own_value, their.get(key)
-            td.set(key, value.reshape(*agents, *own_value.shape[1:]))
-        td = self.current.module[1](td)  # sample actions and their log-probabilities
-        td.set((g, "frozen"), frozen.clone())
-        return td
 
 
 class SelfPlay:
@@ -129,6 +57,7 @@ class SelfPlay:
         reward_window: int = 1,
         seed: int = 0,
     ) -> None:
+        role.check_group(group, n_agents, num_envs)
         self.group, self.actor, self.gate, self.sampler, self.role = group, actor, gate, sampler, role
         self.menagerie = Menagerie(size, directory)
         self.num_envs, self.n_agents, self.episode_length = num_envs, n_agents, episode_length
@@ -174,12 +103,11 @@ class SelfPlay:
         self.actor.frozen = None
         if self.sampled is None:
             return
-        if self.role.name == "restart":
-            TensorDict.from_module(self.actor.current).data.copy_(self.sampled.params)
+        restarted = self.role.draw(
+            self.actor, self.sampled, num_envs=self.num_envs, n_agents=self.n_agents, generator=self.generator
+        )
+        if restarted:
             self.restarted_from = self.sampled.id
-            return
-        self.actor.load_snapshot(self.sampled)
-        self.actor.frozen = self._frozen_mask()
 
     def metrics(self) -> dict[str, float]:
         rewards = [m.reward for m in self.menagerie if not math.isnan(m.reward)]
@@ -200,17 +128,6 @@ class SelfPlay:
         mine = current_policy_steps(batch.get(self.group))
         steps = mine.sum()
         return float(reward[mine].sum() / steps * self.episode_length) if steps else math.nan
-
-    def _frozen_mask(self) -> torch.Tensor:
-        frozen = torch.zeros(self.num_envs, self.n_agents, dtype=torch.bool)
-        if self.role.name == "teammates":
-            k = max(1, min(self.n_agents - 1, round(self.role.frozen_share * self.n_agents)))
-            for w in range(self.num_envs):
-                frozen[w, torch.randperm(self.n_agents, generator=self.generator)[:k]] = True
-        else:  # opponents: whole worlds
-            k = max(1, min(self.num_envs - 1, round(self.role.frozen_share * self.num_envs)))
-            frozen[torch.randperm(self.num_envs, generator=self.generator)[:k]] = True
-        return frozen
 
     def _log(
         self,
@@ -250,8 +167,7 @@ class SelfPlay:
             members = {m.id: m for m in self.menagerie}
             # a draw evicted since it was drawn still plays until the next draw: read it from its folder
             self.sampled = members.get(sampled["id"]) or self.menagerie.read(sampled)
-            if self.role.name != "restart":
-                self.actor.load_snapshot(self.sampled)
+            self.role.resume(self.actor, self.sampled)
         self.actor.frozen = state["frozen"]
         self.restarted_from = state["restarted_from"]
         self.rewards.extend(state["rewards"])
@@ -262,10 +178,52 @@ class SelfPlay:
         return {self.sampled.id} if self.sampled is not None else set()
 
 
+@dataclass
+class SelfPlaySettings:
+    """The keys of a self-play scheme (``conf/selfplay/``) besides its parts, with their types and ranges.
+
+    ``gate``, ``sampler`` and ``role`` are the configs of those parts; each is checked by its own class.
+    """
+
+    name: str = "none"
+    groups: list[str] | str | None = field(default_factory=list)  # the groups that self-play
+    size: int | None = None  # the menagerie's capacity
+    reward_window: int = 1  # iterations of the candidate's own reward averaged for the gate
+    gate: dict | None = None
+    sampler: dict | None = None
+    role: dict | None = None
+
+    def __post_init__(self) -> None:
+        groups = self.groups or []
+        self.groups = [groups] if isinstance(groups, str) else list(groups)
+        if self.name != "none" and not self.groups:
+            raise ValueError(
+                f"selfplay.groups=[] under selfplay={self.name}: must name at least one group that "
+                "self-plays (or use selfplay=none)"
+            )
+        if len(set(self.groups)) < len(self.groups):
+            raise ValueError(f"selfplay.groups={self.groups}: must name each group once")
+        if not self.groups:
+            return
+        for key in ("size", "reward_window"):
+            value = getattr(self, key)
+            if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
+                raise ValueError(f"selfplay.{key}={value!r}: must be an integer >= 1")
+
+    @classmethod
+    def from_config(cls, node: Mapping[str, Any]) -> SelfPlaySettings:
+        """The settings of a scheme's config (a mapping), naming a key the scheme does not have."""
+        keys = {f.name for f in fields(cls)}
+        unknown = sorted(str(k) for k in node if k not in keys and not str(k).startswith("_"))
+        if unknown:
+            raise ValueError(f"selfplay.{unknown[0]}: not a key of a self-play scheme; keys: {sorted(keys)}")
+        return cls(**{k: v for k, v in node.items() if k in keys})
+
+
 def make_selfplay(
     cfg,
     env,
-    actors: dict[str, TensorDictModuleBase],
+    policies: Mapping[str, GroupPolicy],
     *,
     num_envs: int,
     episode_length: int | None,
@@ -274,57 +232,58 @@ def make_selfplay(
 ) -> dict[str, SelfPlay]:
     """One ``SelfPlay`` per group in ``cfg.groups`` (a ``conf/selfplay/`` scheme); none for ``none``.
 
-    ``actors`` maps each group to its collection actor: self-playing groups' entries are replaced by a
-    ``SelfPlayActor`` around them.
+    Each wraps its group's policy (from ``policies``, which is left as it is) in a ``SelfPlayActor`` of
+    its own; ``collection_policy`` puts those actors in the policy that collects.
     """
+    from omegaconf import OmegaConf
+
     from marl_sp.config import build
 
-    groups = cfg.get("groups") or []
-    groups = [groups] if isinstance(groups, str) else list(groups)
-    if not groups:
-        if cfg.get("name", "none") != "none":
-            raise ValueError(
-                f"selfplay.groups=[] under selfplay={cfg.name}: must name at least one group that "
-                "self-plays (or use selfplay=none)"
-            )
+    node = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
+    settings = SelfPlaySettings.from_config(node)
+    if not settings.groups:
         return {}
-    unknown = [g for g in groups if g not in env.group_map]
+    unknown = [g for g in settings.groups if g not in env.group_map]
     if unknown:
         raise ValueError(
             f"selfplay.groups {unknown} are not groups of this env; choices: {list(env.group_map)}"
         )
-    window = cfg.get("reward_window", 1)
-    if not isinstance(window, int) or window < 1:
-        raise ValueError(f"selfplay.reward_window must be an integer >= 1, got {window!r}")
     if not episode_length:
         raise ValueError(
             "self-play needs the env's episode length (env.max_cycles) to measure a policy's reward"
         )
     role = build(cfg.role)
     out = {}
-    for i, group in enumerate(groups):
-        n_agents = len(env.group_map[group])
-        if role.name == "teammates" and n_agents < 2:
-            raise ValueError(f"selfplay/role=teammates needs a group of 2+ agents; {group!r} has {n_agents}")
-        if role.name == "opponents" and num_envs < 2:
-            raise ValueError(
-                "selfplay/role=opponents needs 2+ worlds per batch (frames_per_batch / rollout_fragment)"
-            )
-        actor = SelfPlayActor(group, actors[group])
-        actors[group] = actor
+    for i, group in enumerate(settings.groups):
         out[group] = SelfPlay(
             group,
-            actor,
-            size=cfg.get("size"),
+            SelfPlayActor(group, policies[group]),
+            size=settings.size,
             gate=build(cfg.gate),
             sampler=build(cfg.sampler),
             role=role,
             num_envs=num_envs,
-            n_agents=n_agents,
+            n_agents=len(env.group_map[group]),
             episode_length=episode_length,
             directory=RunDir(run_dir).menagerie(group),
             log_path=RunDir(run_dir).menagerie_log,
-            reward_window=window,
+            reward_window=settings.reward_window,
             seed=seed + 1000 * (i + 1),
         )
     return out
+
+
+def collection_policy(
+    policies: Mapping[str, GroupPolicy], selfplay: Mapping[str, SelfPlay]
+) -> TensorDictSequential:
+    """The policy that collects: each group's actor (in ``policies``' order, the env's groups), a
+    self-playing group's ``SelfPlayActor`` in place of its own."""
+    stray = [g for g in selfplay if g not in policies]
+    if stray:
+        raise ValueError(f"self-playing groups {stray} have no policy; groups: {list(policies)}")
+    for group, sp in selfplay.items():
+        if sp.actor.current_policy is not policies[group]:
+            raise ValueError(f"group {group!r}'s SelfPlayActor wraps another policy than the one that learns")
+    return TensorDictSequential(
+        *(selfplay[g].actor if g in selfplay else policy.actor for g, policy in policies.items())
+    )

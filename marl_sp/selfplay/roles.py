@@ -1,0 +1,143 @@
+"""How a sampled past policy plays (``conf/selfplay/role/``): one class per role, each with its own hooks.
+
+- ``Teammates``: a ``frozen_share`` of the group's agents in every world act with it;
+- ``Opponents``: in a ``frozen_share`` of the worlds the whole group acts with it, so the other groups
+  learn against it; the current policy learns only from the worlds it plays in;
+- ``Restart``: the current policy's parameters are replaced by it, and training continues from there.
+
+``SelfPlay`` calls ``check_group`` once per group at start-up, ``draw`` whenever the sampler draws a
+snapshot, and ``resume`` when a checkpoint brings a draw back; ``freezes_agents`` tells whether the role
+needs the worlds in the main process (where the frozen agents are chosen).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
+
+import torch
+
+from marl_sp.selfplay.menagerie import Snapshot
+
+if TYPE_CHECKING:
+    from marl_sp.selfplay.actor import SelfPlayActor
+
+
+@dataclass(kw_only=True)
+class Role:
+    """What a role shares: its ``name`` (the label runs are grouped and reported by) and how often the
+    sampler draws (``resample_every`` iterations)."""
+
+    name: str = ""
+    resample_every: int = 1
+    #: Whether some agents act with a frozen snapshot (chosen in the main process: one collector worker).
+    freezes_agents: ClassVar[bool] = True
+
+    def __post_init__(self) -> None:
+        own = type(self).__dataclass_fields__["name"].default
+        if self.name != own:
+            raise ValueError(f"selfplay.role.name={self.name!r}: {type(self).__name__} is role {own!r}")
+        if not isinstance(self.resample_every, int) or self.resample_every < 1:
+            raise ValueError(
+                f"selfplay.role.resample_every must be an integer >= 1, got {self.resample_every!r}"
+            )
+
+    def check_group(self, group: str, n_agents: int, num_envs: int) -> None:
+        """Raise ``ValueError`` if this role cannot play in ``group`` with ``num_envs`` worlds a batch."""
+
+    def draw(
+        self, actor: SelfPlayActor, snapshot: Snapshot, *, num_envs: int, n_agents: int, generator
+    ) -> bool:
+        """Put a freshly drawn ``snapshot`` in play; whether the current policy now is exactly it."""
+        raise NotImplementedError
+
+    def resume(self, actor: SelfPlayActor, snapshot: Snapshot) -> None:
+        """Bring back the draw a checkpoint recorded (its frozen agents are restored by ``SelfPlay``)."""
+
+
+@dataclass(kw_only=True)
+class FrozenRole(Role):
+    """A role in which a ``frozen_share`` of the group plays the snapshot, whose transitions don't train."""
+
+    frozen_share: float = 0.5
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 0.0 < self.frozen_share < 1.0:
+            raise ValueError(f"selfplay.role.frozen_share must lie in (0, 1), got {self.frozen_share}")
+
+    def frozen_mask(self, num_envs: int, n_agents: int, generator: torch.Generator) -> torch.Tensor:
+        """``[num_envs, n_agents]`` bool: the agents that act with the snapshot."""
+        raise NotImplementedError
+
+    def draw(
+        self, actor: SelfPlayActor, snapshot: Snapshot, *, num_envs: int, n_agents: int, generator
+    ) -> bool:
+        actor.load_snapshot(snapshot)
+        actor.frozen = self.frozen_mask(num_envs, n_agents, generator)
+        return False
+
+    def resume(self, actor: SelfPlayActor, snapshot: Snapshot) -> None:
+        actor.load_snapshot(snapshot)
+
+
+@dataclass(kw_only=True)
+class Teammates(FrozenRole):
+    """A share of the group's agents in every world act with the snapshot (at least one, never all)."""
+
+    name: str = "teammates"
+    frozen_share: float = 0.2
+
+    def check_group(self, group: str, n_agents: int, num_envs: int) -> None:
+        if n_agents < 2:
+            raise ValueError(f"selfplay/role=teammates needs a group of 2+ agents; {group!r} has {n_agents}")
+
+    def frozen_mask(self, num_envs: int, n_agents: int, generator: torch.Generator) -> torch.Tensor:
+        frozen = torch.zeros(num_envs, n_agents, dtype=torch.bool)
+        k = max(1, min(n_agents - 1, round(self.frozen_share * n_agents)))
+        for world in range(num_envs):
+            frozen[world, torch.randperm(n_agents, generator=generator)[:k]] = True
+        return frozen
+
+
+@dataclass(kw_only=True)
+class Opponents(FrozenRole):
+    """In a share of the worlds (at least one, never all) the whole group acts with the snapshot."""
+
+    name: str = "opponents"
+    frozen_share: float = 0.25
+
+    def check_group(self, group: str, n_agents: int, num_envs: int) -> None:
+        if num_envs < 2:
+            raise ValueError(
+                "selfplay/role=opponents needs 2+ worlds per batch (frames_per_batch / rollout_fragment)"
+            )
+
+    def frozen_mask(self, num_envs: int, n_agents: int, generator: torch.Generator) -> torch.Tensor:
+        frozen = torch.zeros(num_envs, n_agents, dtype=torch.bool)
+        k = max(1, min(num_envs - 1, round(self.frozen_share * num_envs)))
+        frozen[torch.randperm(num_envs, generator=generator)[:k]] = True
+        return frozen
+
+
+@dataclass(kw_only=True)
+class Restart(Role):
+    """The current policy's parameters are replaced by the snapshot's; nobody plays frozen."""
+
+    name: str = "restart"
+    resample_every: int = 5
+    freezes_agents: ClassVar[bool] = False
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.resample_every < 2:
+            raise ValueError(
+                "selfplay.role=restart needs resample_every >= 2: a policy restarted every iteration is "
+                "never itself evaluated, so the gate would only ever see snapshots it already holds"
+            )
+
+    def draw(
+        self, actor: SelfPlayActor, snapshot: Snapshot, *, num_envs: int, n_agents: int, generator
+    ) -> bool:
+        actor.restart_from(snapshot)
+        return True
