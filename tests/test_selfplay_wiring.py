@@ -1,0 +1,83 @@
+"""The self-play wiring: what ``make_selfplay`` returns composes the collection policy, nothing is changed in
+place, roles are chosen by their config's ``_target_``, and the scheme's own keys are checked at start-up."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import TINY
+from tensordict.nn import TensorDictSequential
+
+from marl_sp.config import build, check_config, check_selfplay
+from marl_sp.envs import make_env
+from marl_sp.models import MLP
+from marl_sp.ppo import GroupLearner, PPOSettings
+from marl_sp.selfplay import Opponents, Restart, SelfPlayActor, Teammates, collection_policy, make_selfplay
+
+NUM_ENVS, T = 4, 10
+
+
+def build_selfplay(make_cfg, tmp_path, *overrides: str):
+    torch.manual_seed(0)
+    cfg = make_cfg(*TINY, "selfplay=naive", *overrides)
+    env = make_env("adversarial_pursuit", num_envs=NUM_ENVS, map_size=20, max_cycles=100)
+    algo = PPOSettings(frames_per_batch=NUM_ENVS * T, rollout_fragment=T, minibatch_size=64, num_epochs=1)
+    learners = {g: GroupLearner(env, g, MLP(hidden=[8]), algo) for g in env.group_map}
+    policies = {g: learner.policy for g, learner in learners.items()}
+    early = TensorDictSequential(*(p.actor for p in policies.values()))  # the order that used to break
+    before = dict(policies)
+    selfplay = make_selfplay(
+        cfg.selfplay, env, policies, num_envs=NUM_ENVS, episode_length=100, run_dir=tmp_path, seed=0
+    )
+    return cfg, env, learners, policies, before, early, selfplay
+
+
+def test_make_selfplay_changes_nothing_in_place_and_the_composed_policy_freezes(make_cfg, tmp_path):
+    cfg, env, learners, policies, before, early, selfplay = build_selfplay(make_cfg, tmp_path)
+    assert policies == before and all(policies[g] is before[g] for g in before), "its input is left alone"
+    assert [type(m) for m in early.module] == [type(learners[g].actor) for g in env.group_map]
+    assert not isinstance(learners["predator"].actor, SelfPlayActor)
+
+    selfplay["predator"].start(iteration=0)  # draws the initial policy for the teammates
+    batch = env.rollout(T, collection_policy(policies, selfplay))
+    frozen = batch["predator", "frozen"]
+    assert (frozen.sum(-1) == 1).all(), "round(0.2 x 5) = 1 predator of every world plays the snapshot"
+    assert "frozen" not in batch["prey"].keys(), "the prey keep their own actor"
+
+
+def test_collection_policy_refuses_a_selfplay_built_over_other_policies(make_cfg, tmp_path):
+    *_, selfplay = build_selfplay(make_cfg, tmp_path)
+    _, _, _, other, *_ = build_selfplay(make_cfg, tmp_path / "other")
+    with pytest.raises(ValueError, match="another policy"):
+        collection_policy(other, selfplay)
+
+
+@pytest.mark.parametrize(
+    "role, cls, workers_allowed",
+    [("teammates", Teammates, False), ("opponents", Opponents, False), ("restart", Restart, True)],
+)
+def test_each_role_is_its_own_class_chosen_by_target(make_cfg, tmp_path, role, cls, workers_allowed):
+    cfg, *_, selfplay = build_selfplay(make_cfg, tmp_path, f"selfplay/role={role}", "collector.num_workers=2")
+    assert type(build(cfg.selfplay.role)) is cls and type(selfplay["predator"].role) is cls
+    if workers_allowed:
+        check_selfplay(cfg, selfplay, ["predator", "prey"])
+    else:
+        with pytest.raises(ValueError, match=rf"num_workers=2 .* not selfplay/role={role}"):
+            check_selfplay(cfg, selfplay, ["predator", "prey"])
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["selfplay.reward_window=0"], r"selfplay\.reward_window=0: must be an integer >= 1"),
+        (["selfplay.size=ten"], r"selfplay\.size='ten': must be an integer or null"),
+        (["+selfplay.menagerie_size=3"], r"selfplay\.menagerie_size: not a key of a self-play scheme"),
+        (["selfplay.groups=[predator,predator]"], r"must name each group once"),
+        (["selfplay.role.name=restart"], r"selfplay\.role\.name='restart': Teammates is role 'teammates'"),
+    ],
+)
+def test_the_schemes_own_keys_are_checked_at_start_up(make_cfg, overrides, message):
+    with pytest.raises(ValueError, match=message):
+        cfg = make_cfg(*TINY, "selfplay=naive", *overrides)
+        check_config(cfg)
+        build(cfg.selfplay.role)
