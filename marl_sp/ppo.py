@@ -158,7 +158,8 @@ class GroupPolicy:
 
 
 def make_policy(env, group: str, model: ModelFactory) -> GroupPolicy:
-    """The group's shared policy over ``(group, "observation")``, a TorchRL actor chosen by its action spec.
+    """The group's shared policy over ``(group, "observation")``, its parts named; the TorchRL actor is
+    chosen by the action spec.
 
     Discrete actions (``Categorical``) get a categorical policy over logits. Bounded continuous actions (a
     PettingZoo ``Box``) get a ``TanhNormal`` squashed into the spec's bounds, its location from the network
