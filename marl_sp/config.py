@@ -258,7 +258,12 @@ RESUMABLE = (
 
 def resumed_config(saved: dict, cfg: DictConfig, overrides: list[str]) -> DictConfig:
     """A checkpoint's configuration, with the keys the user overrode taken from the composed ``cfg``."""
+    from marl_sp.selfplay.roles import upgrade_role_config
+
     check_targets(saved)
+    selfplay = saved.get("selfplay") or {}
+    if isinstance(selfplay.get("role"), dict):  # a checkpoint of a version before roles were classes
+        saved = {**saved, "selfplay": {**selfplay, "role": upgrade_role_config(selfplay["role"])}}
     resumed = OmegaConf.create(saved)
     for override in overrides:
         key = override.split("=", 1)[0].lstrip("+~")

@@ -81,3 +81,25 @@ def test_the_schemes_own_keys_are_checked_at_start_up(make_cfg, overrides, messa
         cfg = make_cfg(*TINY, "selfplay=naive", *overrides)
         check_config(cfg)
         build(cfg.selfplay.role)
+
+
+@pytest.mark.parametrize(
+    "role, cls", [("teammates", Teammates), ("opponents", Opponents), ("restart", Restart)]
+)
+def test_a_checkpoint_from_before_roles_were_classes_resumes_with_its_role(make_cfg, role, cls):
+    from omegaconf import OmegaConf
+
+    from marl_sp.config import resumed_config
+
+    saved = OmegaConf.to_container(make_cfg(*TINY, "selfplay=naive"), resolve=True)
+    saved["selfplay"]["role"] = {
+        "_target_": "marl_sp.selfplay.Role",
+        "name": role,
+        "frozen_share": 0.0 if role == "restart" else 0.4,
+        "resample_every": 3,
+    }
+    cfg = resumed_config(saved, make_cfg(*TINY), [])
+    check_config(cfg)
+    built = build(cfg.selfplay.role)
+    assert type(built) is cls and built.resample_every == 3
+    assert role == "restart" or built.frozen_share == 0.4

@@ -12,7 +12,7 @@ needs the worlds in the main process (where the frozen agents are chosen).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, ClassVar
 
 import torch
@@ -141,3 +141,22 @@ class Restart(Role):
     ) -> bool:
         actor.restart_from(snapshot)
         return True
+
+
+#: Before roles were classes, checkpoints' configs named one ``Role`` class and the role by ``name``.
+LEGACY_TARGET = "marl_sp.selfplay.Role"
+TARGETS = {cls().name: f"marl_sp.selfplay.{cls.__name__}" for cls in (Teammates, Opponents, Restart)}
+
+
+def upgrade_role_config(role: dict) -> dict:
+    """A role config a checkpoint of an earlier version saved, as this version's: its role's own class,
+    with the keys that class takes (``restart`` no longer takes ``frozen_share``); others as they are."""
+    if role.get("_target_") != LEGACY_TARGET:
+        return role
+    if role.get("name") not in TARGETS:
+        raise ValueError(f"selfplay.role.name={role.get('name')!r}: must be one of {sorted(TARGETS)}")
+    target = TARGETS[role["name"]]
+    from hydra.utils import get_object
+
+    keys = {f.name for f in fields(get_object(target))}
+    return {"_target_": target, **{k: v for k, v in role.items() if k in keys}}
