@@ -7,4 +7,5 @@ defaults:
 
 seed: 0
 device: cpu
+num_envs: 8          # worlds stepped together
 steps: 2000          # env steps per world

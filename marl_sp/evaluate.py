@@ -1,11 +1,12 @@
 """``python -m marl_sp.evaluate RUN_OR_SWEEP_DIR ... [--episodes N] [--out DIR] [--gif RUN_DIR]``
 
-Cross-play without learning: every run's predators against every run's prey, and against fixed
-references (uniform random play, and a scripted greedy predator that tags whatever prey is in reach),
-over the same seeded episodes for every pair. Writes a matrix of hits per episode and of the predators'
-team return (mean and 95% confidence interval), OpenSkill ratings of the predator and prey policies, a
-heatmap, and optionally an episode rendered to GIF. Reward curves say how a run did against its own
-opponents; this says which policy is better against everyone's.
+Cross-play without learning: every run's policy of one group against every run's policy of the other,
+and against fixed references (uniform random play, and whatever scripted players the env's task has),
+over the same seeded episodes for every pair. Which two groups meet, what is tabulated and what ranks
+them is the env's task's (``marl_sp.envs.tasks``). Writes a matrix of each score (mean and 95% confidence
+interval), OpenSkill ratings of both groups' policies, a heatmap of the first score, and optionally an
+episode rendered to GIF. Reward curves say how a run did against its own opponents; this says which
+policy is better against everyone's.
 """
 
 from __future__ import annotations
@@ -23,16 +24,15 @@ from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from marl_sp.config import build, check_targets
+from marl_sp.envs import MAGENT_ENVS
 from marl_sp.envs.stats import EpisodeStats
+from marl_sp.envs.tasks import CrossPlay, Task, make_task
 from marl_sp.ppo import make_actor
 from marl_sp.run import RunDir, find_runs, load_checkpoint, usable_runs
-from marl_sp.scripted import GreedyPredator, UniformRandomPolicy
 
 
 @torch.no_grad()
-def play(
-    env, policies: dict, name: str, episodes_per_world: int = 1, tag_penalty: float = -0.2
-) -> list[dict]:
+def play(env, policies: dict, task: Task, episodes_per_world: int = 1) -> list[dict]:
     """Episode records of ``policies`` (group -> module writing ``(group, "action")``) in ``env``.
 
     Actions are sampled from the policies (``ExplorationType.RANDOM``), as in training. Each world
@@ -42,7 +42,7 @@ def play(
     if missing:
         raise ValueError(f"no policy for group(s) {missing}; groups: {list(env.group_map)}")
     policy = TensorDictSequential(*[policies[g] for g in env.group_map])
-    stats = EpisodeStats.for_env(env, name, tag_penalty)
+    stats = EpisodeStats.for_env(env, task)
     with set_exploration_type(ExplorationType.RANDOM):
         rollout = env.rollout(env.max_cycles * episodes_per_world, policy, break_when_any_done=False)
     return stats.update(rollout)
@@ -73,53 +73,53 @@ def mean_ci(values: list[float]) -> tuple[float, float]:
 
 
 def cross_play(
-    env, predators: dict, prey: dict, *, episodes_per_world: int, seed: int, name: str
+    env, rows: dict, columns: dict, *, task: Task, setup: CrossPlay, episodes_per_world: int, seed: int
 ) -> list[dict]:
-    """Every predator policy against every prey policy, each pair over the same seeded episodes."""
-    rows = []
-    for pred_name, pred in predators.items():
-        for prey_name, pr in prey.items():
+    """Every row group policy against every column group policy, each pair over the same seeded episodes.
+
+    A result row names the two policies under ``setup.sides``, and has each score's mean and 95% CI
+    (``<score>_mean``, ``<score>_ci95``) and the ranking score's per-episode values (``per_episode_<score>``).
+    """
+    row_group, column_group = setup.groups
+    row_side, column_side = setup.sides
+    ranking = setup.scores[0][0]
+    results = []
+    for row_name, row_policy in rows.items():
+        for column_name, column_policy in columns.items():
             torch.manual_seed(seed)
             env.set_seed(seed)
-            records = play(env, {"predator": pred, "prey": pr}, name, episodes_per_world)
-            hits, hits_ci = mean_ci([r["predator/hits"] for r in records])
-            team, team_ci = mean_ci([r["predator/team_return"] for r in records])
-            rate, _ = mean_ci([r["predator/hit_rate"] for r in records])
-            rows.append(
-                {
-                    "predators": pred_name,
-                    "prey": prey_name,
-                    "episodes": len(records),
-                    "hits_mean": hits,
-                    "hits_ci95": hits_ci,
-                    "team_return_mean": team,
-                    "team_return_ci95": team_ci,
-                    "hit_rate_mean": rate,
-                    "per_episode_hits": [r["predator/hits"] for r in records],
-                }
+            records = play(
+                env, {row_group: row_policy, column_group: column_policy}, task, episodes_per_world
             )
-    return rows
+            result = {row_side: row_name, column_side: column_name, "episodes": len(records)}
+            for short, key, _ in setup.scores:
+                result[f"{short}_mean"], result[f"{short}_ci95"] = mean_ci([r[key] for r in records])
+            result[f"per_episode_{ranking}"] = [r[setup.scores[0][1]] for r in records]
+            results.append(result)
+    return results
 
 
-def ratings(rows: list[dict]) -> dict[str, dict[str, tuple[float, float]]]:
-    """OpenSkill (Plackett-Luce) ratings of predator and of prey policies from the cross-play episodes.
+def ratings(results: list[dict], setup: CrossPlay) -> dict[str, dict[str, tuple[float, float]]]:
+    """OpenSkill (Plackett-Luce) ratings of each side's policies from the cross-play episodes.
 
     Each (opponent, episode) is a match among all the policies of one side that faced that opponent in
-    that episode, ranked by hits (more is better for predators, fewer for prey).
+    that episode, ranked by the ranking score (higher is better for the row side, lower for the column side).
     """
     from openskill.models import PlackettLuce
 
     model = PlackettLuce()
+    row_side, column_side = setup.sides
+    per_episode = f"per_episode_{setup.scores[0][0]}"
     out = {}
-    for side, other, sign in (("predators", "prey", -1.0), ("prey", "predators", 1.0)):
-        players = {name: model.rating(name=name) for name in dict.fromkeys(r[side] for r in rows)}
-        for opponent in dict.fromkeys(r[other] for r in rows):
-            games = [r for r in rows if r[other] == opponent]
+    for side, other, sign in ((row_side, column_side, -1.0), (column_side, row_side, 1.0)):
+        players = {name: model.rating(name=name) for name in dict.fromkeys(r[side] for r in results)}
+        for opponent in dict.fromkeys(r[other] for r in results):
+            games = [r for r in results if r[other] == opponent]
             if len(games) < 2:  # a match needs two policies of this side (one run, no references)
                 continue
-            for episode in range(min(len(r["per_episode_hits"]) for r in games)):
+            for episode in range(min(len(r[per_episode]) for r in games)):
                 teams = [[players[r[side]]] for r in games]
-                scores = [sign * r["per_episode_hits"][episode] for r in games]  # rank 1 is best
+                scores = [sign * r[per_episode][episode] for r in games]  # rank 1 is best
                 ranks = [sorted(scores).index(s) + 1 for s in scores]
                 for r, team in zip(games, model.rate(teams, ranks=ranks), strict=True):
                     players[r[side]] = team[0]
@@ -127,37 +127,36 @@ def ratings(rows: list[dict]) -> dict[str, dict[str, tuple[float, float]]]:
     return out
 
 
-def write_outputs(rows: list[dict], rated: dict, out: Path) -> list[Path]:
+def write_outputs(results: list[dict], rated: dict, setup: CrossPlay, out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
-    fields = [k for k in rows[0] if k != "per_episode_hits"]
+    fields = [k for k in results[0] if not k.startswith("per_episode_")]
     with (out / "crossplay.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fields)
         writer.writeheader()
-        writer.writerows({k: r[k] for k in fields} for r in rows)
+        writer.writerows({k: r[k] for k in fields} for r in results)
     with (out / "ratings.csv").open("w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["side", "policy", "mu", "sigma", "ordinal"])
         for side, table in rated.items():
             for name, (mu, sigma) in sorted(table.items(), key=lambda kv: -(kv[1][0] - 3 * kv[1][1])):
                 writer.writerow([side, name, mu, sigma, mu - 3 * sigma])
-    predators = list(dict.fromkeys(r["predators"] for r in rows))
-    prey = list(dict.fromkeys(r["prey"] for r in rows))
-    cell = {(r["predators"], r["prey"]): r for r in rows}
+    row_side, column_side = setup.sides
+    rows = list(dict.fromkeys(r[row_side] for r in results))
+    columns = list(dict.fromkeys(r[column_side] for r in results))
+    cell = {(r[row_side], r[column_side]): r for r in results}
     lines = [
         "# Cross-play",
         "",
-        f"{rows[0]['episodes']} seeded episodes per pair, the same for every pair.",
+        f"{results[0]['episodes']} seeded episodes per pair, the same for every pair.",
         "",
     ]
-    for metric, title in (
-        ("hits", "Hits per episode"),
-        ("team_return", "Predators' team return per episode"),
-    ):
-        lines += [f"## {title} (mean ± 95% CI; rows: predators, columns: prey)", ""]
-        lines += ["| predators \\ prey | " + " | ".join(prey) + " |", "|---" * (len(prey) + 1) + "|"]
-        for p in predators:
+    for short, _, title in setup.scores:
+        lines += [f"## {title} (mean ± 95% CI; rows: {row_side}, columns: {column_side})", ""]
+        lines += [f"| {row_side} \\ {column_side} | " + " | ".join(columns) + " |"]
+        lines += ["|---" * (len(columns) + 1) + "|"]
+        for p in rows:
             values = [
-                f"{cell[p, q][f'{metric}_mean']:.1f} ± {cell[p, q][f'{metric}_ci95']:.1f}" for q in prey
+                f"{cell[p, q][f'{short}_mean']:.1f} ± {cell[p, q][f'{short}_ci95']:.1f}" for q in columns
             ]
             lines.append(f"| {p} | " + " | ".join(values) + " |")
         lines.append("")
@@ -168,26 +167,28 @@ def write_outputs(rows: list[dict], rated: dict, out: Path) -> list[Path]:
             lines.append(f"| {name} | {mu:.2f} | {sigma:.2f} | {mu - 3 * sigma:.2f} |")
         lines.append("")
     (out / "crossplay.md").write_text("\n".join(lines))
-    heatmap(predators, prey, cell, out / "crossplay.png")
+    heatmap(rows, columns, cell, setup, out / "crossplay.png")
     return [out / n for n in ("crossplay.csv", "ratings.csv", "crossplay.md", "crossplay.png")]
 
 
-def heatmap(predators: list[str], prey: list[str], cell: dict, path: Path) -> None:
+def heatmap(rows: list[str], columns: list[str], cell: dict, setup: CrossPlay, path: Path) -> None:
+    """The ranking score of every pair."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    values = np.array([[cell[p, q]["hits_mean"] for q in prey] for p in predators])
-    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(prey), 1.2 + 0.6 * len(predators)))
+    short, _, title = setup.scores[0]
+    values = np.array([[cell[p, q][f"{short}_mean"] for q in columns] for p in rows])
+    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(columns), 1.2 + 0.6 * len(rows)))
     image = ax.imshow(values, cmap="viridis", aspect="auto")
-    ax.set_xticks(range(len(prey)), prey, rotation=30, ha="right")
-    ax.set_yticks(range(len(predators)), predators)
-    ax.set_xlabel("prey policy")
-    ax.set_ylabel("predator policy")
-    ax.set_title("Cross-play: predators' hits per episode")
-    for i in range(len(predators)):
-        for j in range(len(prey)):
+    ax.set_xticks(range(len(columns)), columns, rotation=30, ha="right")
+    ax.set_yticks(range(len(rows)), rows)
+    ax.set_xlabel(f"{setup.sides[1]} policy")
+    ax.set_ylabel(f"{setup.sides[0]} policy")
+    ax.set_title(f"Cross-play: {title}")
+    for i in range(len(rows)):
+        for j in range(len(columns)):
             ax.text(
                 j,
                 i,
@@ -196,7 +197,7 @@ def heatmap(predators: list[str], prey: list[str], cell: dict, path: Path) -> No
                 va="center",
                 color="w" if values[i, j] < values.max() / 2 else "k",
             )
-    fig.colorbar(image, ax=ax, label="hits per episode")
+    fig.colorbar(image, ax=ax, label=short.replace("_", " "))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -244,8 +245,12 @@ def main(argv: list[str] | None = None) -> list[Path]:
     parser.add_argument("--worlds", type=int, default=4, help="worlds played at once")
     parser.add_argument("--seed", type=int, default=1234)
     parser.add_argument("--out", type=Path, default=None, help="default: <first dir>/evaluation")
-    parser.add_argument("--no-references", action="store_true", help="leave out random and greedy play")
-    parser.add_argument("--gif", default=None, help="also render an episode of this run (or 'greedy') to GIF")
+    parser.add_argument("--no-references", action="store_true", help="leave out the reference policies")
+    parser.add_argument(
+        "--gif",
+        default=None,
+        help="also render an episode of this run (or 'reference': the references) to GIF",
+    )
     parser.add_argument(
         "--include-incomplete", action="store_true", help="also play runs that stopped before their budget"
     )
@@ -261,34 +266,37 @@ def main(argv: list[str] | None = None) -> list[Path]:
     for run in runs:  # a stored config is data: only this project's classes may be built from it
         check_targets(run.config)
     env_cfg = dict(runs[0].config["env"])
-    same = lambda env: dict(env, seed=None, device=None, num_envs=None)  # noqa: E731  (what may differ)
+    # what may differ among runs of one env: the worlds, and the global state only some models read
+    same = lambda env: dict(env, seed=None, device=None, num_envs=None, return_state=None)  # noqa: E731
     mismatched = [r.name for r in runs if same(r.config["env"]) != same(env_cfg)]
     if mismatched:
         raise ValueError(f"runs {mismatched} were trained on another env config than {runs[0].name}")
-    if env_cfg["name"] != "adversarial_pursuit":
-        raise ValueError(
-            f"cross-play is for adversarial_pursuit (predators vs prey), got env {env_cfg['name']!r}"
-        )
-    # The native backend whatever the runs trained on: the same env step for step (tests/test_envs.py),
-    # much faster, and the greedy reference and the GIF read its engine.
-    env_cfg.update(num_envs=args.worlds, seed=args.seed, return_state=False, device="cpu", backend="magent")
+    # A MAgent2 env plays on the native backend whatever the runs trained on: the same env step for step
+    # (tests/test_envs.py), much faster, and scripted references and the GIF read its engine.
+    backend = "magent" if env_cfg["name"] in MAGENT_ENVS else env_cfg.get("backend")
+    env_cfg.update(num_envs=args.worlds, seed=args.seed, return_state=False, device="cpu", backend=backend)
     env = build(OmegaConf.create(env_cfg))
+    task = make_task(env_cfg)
+    setup = task.crossplay(env)
+    if setup is None:
+        raise ValueError(
+            f"cross-play needs two groups that meet; env {env_cfg['name']!r} has {list(env.group_map)}"
+        )
     policies = {run.name: load_policies(run.path, env) for run in runs}
-    predators = {label: p["predator"] for label, p in policies.items()}
-    prey = {label: p["prey"] for label, p in policies.items()}
+    sides = {g: {label: p[g] for label, p in policies.items()} for g in setup.groups}
     if not args.no_references:
-        predators["greedy (scripted)"] = GreedyPredator.for_env(env)
-        predators["random"] = UniformRandomPolicy.for_env(env, "predator")
-        prey["random"] = UniformRandomPolicy.for_env(env, "prey")
-    rows = cross_play(
-        env, predators, prey, episodes_per_world=args.episodes, seed=args.seed, name=env_cfg["name"]
+        for g in setup.groups:
+            sides[g].update(setup.references.get(g, {}))
+    rows, columns = (sides[g] for g in setup.groups)
+    results = cross_play(
+        env, rows, columns, task=task, setup=setup, episodes_per_world=args.episodes, seed=args.seed
     )
     out = args.out or Path(args.runs[0]) / "evaluation"
-    written = write_outputs(rows, ratings(rows), out)
+    written = write_outputs(results, ratings(results, setup), setup, out)
     if args.gif:
         chosen = (
-            {"predator": predators["greedy (scripted)"], "prey": prey["random"]}
-            if args.gif == "greedy"
+            {g: next(iter(setup.references[g].values())) for g in setup.groups}
+            if args.gif == "reference"
             else load_policies(args.gif, env)
         )
         written.append(render_gif(env, chosen, out / "episode.gif"))

@@ -21,22 +21,9 @@ import matplotlib
 import numpy as np
 from matplotlib.figure import Figure  # a bare Figure renders with Agg and leaves pyplot's state alone
 
+from marl_sp.envs.tasks import REWARD, Metric, known_metrics, make_task
 from marl_sp.run import Run, assign_labels, find_runs, selfplay_sizes, usable_runs
 
-REWARD = "episode_reward_mean"
-HITS = "predator/hits"
-METRICS = (REWARD, HITS, "predator/hit_rate", "predator/team_return")
-DEFAULT_THRESHOLDS = {REWARD: -700.0, HITS: 1000.0, "predator/hit_rate": 0.5, "predator/team_return": 0.0}
-TITLES = {
-    REWARD: "Mean episode reward (sum over all agents, RLlib's episode_reward_mean)",
-    HITS: "Predator hits per episode (predator/hits)",
-}
-YLABELS = {
-    REWARD: "episode reward (sum over all agents)",
-    HITS: "hits per episode (count)",
-    "predator/hit_rate": "hits per attack (fraction)",
-    "predator/team_return": "predator team return per episode",
-}
 STEPS_LABEL = "environment steps (all worlds)"
 MAX_DEPTH = 3
 
@@ -60,6 +47,20 @@ def load_runs(sweep_dir: str | Path, include_incomplete: bool = False) -> list[R
         raise FileNotFoundError(f"No runs with metrics in {sweep_dir}")
     assign_labels(runs)  # labels from what varies among the runs shown
     return runs
+
+
+def metrics_of(runs: list[Run]) -> dict[str, Metric]:
+    """The metrics the runs' env tasks report (``marl_sp.envs.tasks``), by key, in the tasks' order."""
+    out: dict[str, Metric] = {}
+    for task in {r.config["env"]["name"]: make_task(r.config["env"]) for r in runs}.values():
+        for metric in task.metrics:
+            out.setdefault(metric.key, metric)
+    return out
+
+
+def default_thresholds(runs: list[Run]) -> dict[str, float | None]:
+    """Each metric's default threshold, from the runs' env tasks."""
+    return {key: metric.threshold for key, metric in metrics_of(runs).items()}
 
 
 def groups_of(runs: list[Run]) -> dict[str, list[Run]]:
@@ -149,11 +150,14 @@ def summarize_metric(label: str, runs: list[Run], metric: str, threshold: float 
 
 
 def summarize(runs: list[Run], thresholds: dict[str, float] | None = None) -> list[dict[str, Any]]:
-    """The rows of summary.csv: per trial group and per metric of METRICS that its runs have."""
-    thresholds = DEFAULT_THRESHOLDS if thresholds is None else thresholds
+    """The rows of summary.csv: per trial group and per metric of the runs' tasks that its runs have.
+
+    ``thresholds`` override the tasks' defaults (``default_thresholds``) for the metrics they name.
+    """
+    thresholds = default_thresholds(runs) | (thresholds or {})
     rows = []
     for group, members in groups_of(runs).items():
-        for metric in METRICS:
+        for metric in metrics_of(runs):
             having = [r for r in members if has_metric(r, metric)]
             if having:
                 rows.append(summarize_metric(group, having, metric, thresholds.get(metric)))
@@ -184,20 +188,22 @@ def plot_band(ax: Any, runs: list[Run], metric: str, color: Any, label: str) -> 
 
 
 def plot_fig2(runs: list[Run], path: Path) -> Path:
-    """Mean ± std over seeds per group against env steps; a second panel for predator hits when present."""
-    metrics = [m for m in (REWARD, HITS) if any(has_metric(r, m) for r in runs)]
+    """Mean ± std over seeds per group against env steps: a panel per metric with a title (the reward, and
+    the task's headline statistic, e.g. hits) that the runs have."""
+    titled = [m for m in metrics_of(runs).values() if m.title]
+    metrics = [m for m in titled if any(has_metric(r, m.key) for r in runs)]
     if not metrics:
-        raise ValueError(f"No run has {REWARD} or {HITS}; nothing to plot")
+        raise ValueError(f"No run has any of {[m.key for m in titled]}; nothing to plot")
     groups = groups_of(runs)
     colors = _colors(list(groups))
     fig = Figure(figsize=(7 * len(metrics), 5), layout="constrained")
     for i, metric in enumerate(metrics):
         ax = fig.add_subplot(1, len(metrics), i + 1)
         for g, members in groups.items():
-            having = [r for r in members if metric in r.metrics]
+            having = [r for r in members if metric.key in r.metrics]
             if having:
-                plot_band(ax, having, metric, colors[g], f"{g}, n={len(having)} seeds")
-        _style(ax, TITLES[metric], YLABELS[metric])
+                plot_band(ax, having, metric.key, colors[g], f"{g}, n={len(having)} seeds")
+        _style(ax, metric.title, metric.ylabel)
         ax.legend(fontsize=8)
     fig.suptitle("Mean over seeds, shaded ±1 std (population)", fontsize=9)
     fig.savefig(path, dpi=120)
@@ -206,6 +212,7 @@ def plot_fig2(runs: list[Run], path: Path) -> Path:
 
 def plot_fig3(runs: list[Run], path: Path, metric: str = REWARD) -> Path:
     """One panel per group: each trial thin, their mean thick, ±1 std shaded."""
+    shown = metrics_of(runs)[metric]
     groups = {g: [r for r in rs if metric in r.metrics] for g, rs in groups_of(runs).items()}
     groups = {g: rs for g, rs in groups.items() if rs}
     colors = _colors(list(groups))
@@ -218,14 +225,14 @@ def plot_fig3(runs: list[Run], path: Path, metric: str = REWARD) -> Path:
             ax.plot(r.env_steps, r.metrics[metric], color=colors[g], lw=0.8, alpha=0.5)
         plot_band(ax, members, metric, colors[g], "mean ± std")
         ax.plot([], [], color=colors[g], lw=0.8, alpha=0.5, label=f"trials (n={len(members)})")
-        _style(ax, g, YLABELS[metric])
+        _style(ax, g, shown.ylabel)
         # axis labels on the outer panels only; x ticks stay on all, as a last row may be short
-        ax.set_ylabel(YLABELS[metric] if i % ncols == 0 else "")
+        ax.set_ylabel(shown.ylabel if i % ncols == 0 else "")
         ax.set_xlabel(STEPS_LABEL if i + ncols >= len(groups) else "")
         ax.legend(fontsize=8)
     for ax in axes[len(groups) :]:
         ax.set_visible(False)
-    fig.suptitle(f"{TITLES[metric]}: every trial", fontsize=11)
+    fig.suptitle(f"{shown.title or shown.ylabel}: every trial", fontsize=11)
     fig.savefig(path, dpi=120)
     return path
 
@@ -254,7 +261,7 @@ def plot_menagerie_size(runs: list[Run], path: Path, metric: str = REWARD) -> Pa
     ax.set_xticks(selfplay_sizes(runs))
     ax.set_title(f"Final {metric} vs menagerie size (mean ± std over seeds)", fontsize=10)
     ax.set_xlabel("menagerie size (snapshots)")
-    ax.set_ylabel(YLABELS[metric])
+    ax.set_ylabel(metrics_of(runs)[metric].ylabel)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     fig.savefig(path, dpi=120)
@@ -303,7 +310,7 @@ def markdown_summary(
         "and best − final > 0.1 |best|, "
         "i.e. that lost more than half of what they had gained, by more than a tenth of their best",
     ]
-    for metric in METRICS:
+    for metric in metrics_of(runs):
         lines += _metric_table([r for r in rows if r["metric"] == metric], metric)
     return "\n".join(lines) + "\n"
 
@@ -352,18 +359,26 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--include-incomplete", action="store_true", help="also count runs that stopped before their budget"
     )
-    p.add_argument("--threshold-reward", type=float, default=DEFAULT_THRESHOLDS[REWARD])
-    p.add_argument("--threshold-hits", type=float, default=DEFAULT_THRESHOLDS[HITS])
-    p.add_argument("--threshold-hit-rate", type=float, default=DEFAULT_THRESHOLDS["predator/hit_rate"])
-    p.add_argument("--threshold-team-return", type=float, default=DEFAULT_THRESHOLDS["predator/team_return"])
+    for metric in known_metrics().values():  # every task's: the sweep dir is not read yet
+        p.add_argument(
+            f"--threshold-{metric.short}",
+            type=float,
+            default=None,
+            dest=f"threshold:{metric.key}",
+            help=f"threshold of {metric.key} (default: the env task's)",
+        )
     return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> list[Path]:
     """Write the figures and summaries of a sweep; returns (and prints) the written paths."""
     args = parse_args(argv)
-    given = (args.threshold_reward, args.threshold_hits, args.threshold_hit_rate, args.threshold_team_return)
-    thresholds = dict(zip(METRICS, given, strict=True))
+    prefix = "threshold:"
+    thresholds = {
+        key[len(prefix) :]: value
+        for key, value in vars(args).items()
+        if key.startswith(prefix) and value is not None
+    }
     runs = load_runs(args.sweep_dir, args.include_incomplete)
     out = args.out if args.out is not None else args.sweep_dir / "report"
     out.mkdir(parents=True, exist_ok=True)

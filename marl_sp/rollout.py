@@ -12,16 +12,17 @@ from tqdm import tqdm
 from marl_sp import CONF_DIR
 from marl_sp.config import build
 from marl_sp.envs.stats import EpisodeStats, mean_records
+from marl_sp.envs.tasks import Task, make_task
 
 
-def random_rollout(env, name: str, steps: int, tag_penalty: float = -0.2, progress: bool = True) -> dict:
+def random_rollout(env, task: Task, steps: int, progress: bool = True) -> dict:
     """Step ``env`` ``steps`` times with uniform random actions; return episode means and throughput."""
-    stats = EpisodeStats.for_env(env, name, tag_penalty)
+    stats = EpisodeStats.for_env(env, task)
     num_envs = env.batch_size.numel() or 1
     n_agents = sum(len(a) for a in env.group_map.values())
     td = env.reset()
     records, chunk, start = [], [], time.perf_counter()
-    bar = tqdm(total=steps, desc=f"random rollout {name}", unit="step", disable=not progress)
+    bar = tqdm(total=steps, desc=f"random rollout {task.name}", unit="step", disable=not progress)
     for t in range(steps):
         td = env.rand_action(td)
         step, td = env.step_and_maybe_reset(td)
@@ -45,8 +46,8 @@ def random_rollout(env, name: str, steps: int, tag_penalty: float = -0.2, progre
 
 @hydra.main(version_base=None, config_path=CONF_DIR, config_name="rollout")
 def main(cfg: DictConfig) -> None:
-    env = build(cfg.env)
-    summary = random_rollout(env, cfg.env.name, cfg.steps, cfg.env.get("tag_penalty", -0.2))
+    env = build(cfg.env, num_envs=cfg.num_envs)
+    summary = random_rollout(env, make_task(cfg.env), cfg.steps)
     env.close()
     width = max(map(len, summary))
     for key, value in summary.items():

@@ -18,7 +18,7 @@ from pathlib import Path
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from tensordict.nn import TensorDictSequential
 from torchrl.checkpoint import GlobalRNGState, StopOnSignal
 from tqdm import tqdm
@@ -27,6 +27,7 @@ from marl_sp import CONF_DIR
 from marl_sp.collect import BatchCollector
 from marl_sp.config import build, check_config, check_selfplay, resolve_train_groups, resumed_config
 from marl_sp.envs.stats import EpisodeStats, mean_records
+from marl_sp.envs.tasks import Task, make_task
 from marl_sp.loggers import CSVLogger
 from marl_sp.ppo import GroupLearner
 from marl_sp.run import EXIT_STOPPED, RunDir
@@ -79,7 +80,8 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
     # The engine's RNG cannot be saved: a resumed run reseeds its worlds from the iteration it resumes at.
     start = saved["iteration"] if saved else 0
     env_seed = cfg.seed + 7919 * start
-    env = build(cfg.env, num_envs=algo.num_envs, seed=env_seed, return_state=model.uses_state)
+    record_derived(cfg, algo, model)
+    env = build(cfg.env, seed=env_seed)
     train_groups = resolve_train_groups(cfg, env)
     learners = {g: GroupLearner(env, g, model, algo, device=cfg.device) for g in env.group_map}
     actors = {g: learner.actor for g, learner in learners.items()}
@@ -94,7 +96,8 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
     )
     check_selfplay(cfg, selfplay, train_groups)
     policy = TensorDictSequential(*actors.values())
-    stats = EpisodeStats.for_env(env, cfg.env.name, cfg.env.get("tag_penalty", -0.2))
+    task = make_task(cfg.env)
+    stats = EpisodeStats.for_env(env, task)
     recent = deque(maxlen=algo.num_envs)  # episodes behind each row's means, as RLlib smooths
     counters = {"iteration": 0, "env_steps": 0, "agent_steps": 0, "wall_s": 0.0}
     restore_checkpoint(run, saved, counters, learners, selfplay, recent)
@@ -167,7 +170,7 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
                 done = counters["iteration"] == iterations
                 if done or stop.requested or counters["iteration"] % cfg.checkpoint_every == 0:
                     save()
-                bar.set_postfix(_progress(row), refresh=False)
+                bar.set_postfix(progress_fields(row, task), refresh=False)
                 bar.update(1)
                 if stop.requested and not done:
                     status("stopped", signal=stop.signal_name)
@@ -261,13 +264,21 @@ def _extra_loggers(cfg: DictConfig, run_dir: Path, saved: dict | None) -> list:
     return [make_logger(run_dir=str(run_dir), run_config=config, resume_id=resume_id)]
 
 
-def _progress(row: dict) -> dict:
+def record_derived(cfg: DictConfig, algo, model) -> None:
+    """Write what the run derives into its config, so the saved config (checkpoint, run.json, wandb) shows
+    what ran: the number of worlds (``frames_per_batch / rollout_fragment``) and whether the env returns
+    the global state (the model's need)."""
+    with open_dict(cfg):
+        cfg.env.num_envs = algo.num_envs
+        cfg.env.return_state = model.uses_state
+
+
+def progress_fields(row: dict, task: Task) -> dict:
+    """The progress bar's fields: throughput, and the task's metrics that have a format."""
     shown = {"steps/s": f"{row['env_steps_per_s']:,.0f}"}
-    if "episode_reward_mean" in row:
-        shown["reward"] = f"{row['episode_reward_mean']:.1f}"
-    for key in ("predator/hits", "predator/hit_rate"):
-        if key in row:
-            shown[key.split("/")[1]] = f"{row[key]:.2f}" if "rate" in key else f"{row[key]:.0f}"
+    for metric in task.metrics:
+        if metric.fmt and metric.key in row:
+            shown[metric.short] = f"{row[metric.key]:{metric.fmt}}"
     return shown
 
 
@@ -293,7 +304,8 @@ def main(cfg: DictConfig) -> None:
         sys.exit(EXIT_STOPPED)
     print(f"\nmetrics:    {run.metrics}\ncheckpoint: {run.checkpoint}")
     if row:
-        keys = ["iteration", "env_steps", "episode_reward_mean", "predator/hits", "predator/hit_rate"]
+        shown = [m.key for m in make_task(cfg.env).metrics if m.fmt]
+        keys = ["iteration", "env_steps", *shown]
         print("last iteration: " + ", ".join(f"{k}={row[k]:.4g}" for k in keys if k in row))
 
 

@@ -11,6 +11,7 @@ from torchrl.envs.utils import check_env_specs
 from marl_sp.envs import MAGENT_ENVS, PETTINGZOO_ENVS, make_env, make_parallel_env
 from marl_sp.envs.pettingzoo import resolve_module
 from marl_sp.envs.stats import EpisodeStats, mean_records
+from marl_sp.envs.tasks import AdversarialPursuit, make_task
 
 # Small maps keep every env fast; each still has agents of every group.
 SMALL = {
@@ -163,7 +164,7 @@ def test_collector_auto_resets_finished_worlds():
 
 def test_episode_statistics_hold_adversarial_pursuit_identities():
     env = make_env("adversarial_pursuit", num_envs=2, map_size=20, max_cycles=100)
-    stats = EpisodeStats.for_env(env, "adversarial_pursuit", tag_penalty=-0.2)
+    stats = EpisodeStats.for_env(env, make_task({"name": "adversarial_pursuit", "tag_penalty": -0.2}))
     collector = Collector(
         env, None, frames_per_batch=2 * 70, total_frames=2 * 70 * 5
     )  # episodes straddle batches
@@ -186,7 +187,7 @@ def test_episode_statistics_hold_adversarial_pursuit_identities():
 def test_uniform_random_play_matches_reference_hit_rate():
     # measured reference (docs/findings.md): random predators land about 3% of their attacks
     env = make_env("adversarial_pursuit", num_envs=2, map_size=20, max_cycles=500, seed=1)
-    stats = EpisodeStats.for_env(env, "adversarial_pursuit")
+    stats = EpisodeStats.for_env(env, make_task({"name": "adversarial_pursuit"}))
     collector = Collector(env, None, frames_per_batch=2 * 500, total_frames=2 * 500)
     means = mean_records([r for batch in collector for r in stats.update(batch)])
     collector.shutdown()
@@ -209,3 +210,27 @@ def test_bad_input_names_the_value_and_the_choices(call, message):
     with pytest.raises(ValueError, match="choices|must be") as err:
         call()
     assert message in str(err.value)
+
+
+def test_attack_base_of_adversarial_pursuit_task_is_the_engines():
+    env = make_env("adversarial_pursuit", map_size=20)
+    handle = next(g.handle for g in env.groups if g.name == "predator")
+    base, _ = env.worlds[0].env.get_view2attack(handle)
+    assert int(base) == AdversarialPursuit.ATTACK_BASE
+
+
+def test_a_generic_task_adds_no_statistics_and_crossplays_its_two_groups():
+    env = make_env("simple_tag", backend="pettingzoo", num_envs=2, max_cycles=10)
+    task = make_task({"name": "simple_tag"})
+    collector = Collector(env, None, frames_per_batch=2 * 10, total_frames=2 * 10)
+    records = [r for batch in collector for r in EpisodeStats.for_env(env, task).update(batch)]
+    collector.shutdown()
+    assert len(records) == 2
+    groups = sorted(env.group_map)
+    assert set(records[0]) == {"episode_reward"} | {
+        f"{g}/{k}" for g in groups for k in ("reward_per_agent", "team_return")
+    }
+    assert [m.key for m in task.metrics] == ["episode_reward_mean"]
+    setup = task.crossplay(env)
+    assert sorted(setup.groups) == groups and setup.scores[0][1] == f"{setup.groups[0]}/team_return"
+    assert all(set(refs) == {"random"} for refs in setup.references.values())

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from marl_sp.envs import make_env
+from marl_sp.envs.tasks import make_task
 from marl_sp.evaluate import cross_play, load_policies, play
 from marl_sp.evaluate import main as evaluate_main
 from marl_sp.report import load_runs, summarize
@@ -87,14 +88,16 @@ def test_cross_play_diagonal_equals_each_runs_own_match(tmp_path):
     policies = [load_policies(r, env) for r in runs]
     predators = {f"run{i}": p["predator"] for i, p in enumerate(policies)}
     prey = {f"run{i}": p["prey"] for i, p in enumerate(policies)}
+    task = make_task({"name": "adversarial_pursuit"})
+    setup = task.crossplay(env)
     matrix = {
         (r["predators"], r["prey"]): r
-        for r in cross_play(env, predators, prey, episodes_per_world=1, seed=7, name="adversarial_pursuit")
+        for r in cross_play(env, predators, prey, task=task, setup=setup, episodes_per_world=1, seed=7)
     }
     for i, own in enumerate(policies):
         torch.manual_seed(7)
         env.set_seed(7)
-        records = play(env, own, "adversarial_pursuit")
+        records = play(env, own, task)
         assert matrix[f"run{i}", f"run{i}"]["per_episode_hits"] == [r["predator/hits"] for r in records]
         assert matrix[f"run{i}", f"run{i}"]["hits_mean"] == pytest.approx(
             np.mean([r["predator/hits"] for r in records])

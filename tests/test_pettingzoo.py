@@ -13,6 +13,7 @@ from torchrl.modules import TanhNormal
 from marl_sp.config import build
 from marl_sp.envs import make_env
 from marl_sp.envs.stats import mean_records
+from marl_sp.envs.tasks import make_task
 from marl_sp.evaluate import load_policies, play
 from marl_sp.models import MLP
 from marl_sp.ppo import GroupLearner, PPOSettings
@@ -59,7 +60,7 @@ def test_each_mpe_config_trains_and_its_policies_play(make_cfg, tmp_path, env_co
     assert row["env_steps"] == 200 and row["episodes"] > 0
     env = build(cfg.env, num_envs=2, seed=5)
     policies = load_policies(tmp_path, env)
-    records = play(env, policies, cfg.env.name)
+    records = play(env, policies, make_task(cfg.env))
     assert len(records) == 2 and set(records[0]) >= {f"{g}/team_return" for g in env.group_map}
 
 
@@ -179,7 +180,7 @@ def evaluate_against_random(run_dir, cfg, group: str, episodes_per_world: int = 
     for policies in (trained, {**trained, group: UniformRandomPolicy.for_env(env, group)}):
         torch.manual_seed(0)
         env.set_seed(123)
-        results.append(mean_records(play(env, policies, cfg.env.name, episodes_per_world)))
+        results.append(mean_records(play(env, policies, make_task(cfg.env), episodes_per_world)))
     return results[0], results[1]
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from marl_sp.report import DEFAULT_THRESHOLDS, load_runs, main, summarize
+from marl_sp.report import default_thresholds, load_runs, main, summarize
 
 ITERATIONS = 20
 EMPTY_FIRST = 2  # no episode has finished in the first iterations: empty cells
@@ -119,7 +119,7 @@ def test_report_files_and_numbers(sweep: Path, tmp_path: Path, capsys: pytest.Ca
 
     runs = load_runs(sweep)
     assert len(runs) == 4 and [r.label for r in runs] == ["naive", "naive", "max_reward", "max_reward"]
-    thresholds = DEFAULT_THRESHOLDS | {"predator/hits": 1500.0}
+    thresholds = default_thresholds(runs) | {"predator/hits": 1500.0}
     rows = {(r["label"], r["metric"]): r for r in summarize(runs, thresholds)}
     assert len(rows) == 2 * 4
     for scheme in ("naive", "max_reward"):
@@ -148,7 +148,7 @@ def test_menagerie_sizes_and_missing_predator_columns(tmp_path: Path) -> None:
     main([str(sweep)])
 
     assert (sweep / "report" / "menagerie_size.png").stat().st_size > 0
-    rows = summarize(load_runs(sweep), DEFAULT_THRESHOLDS)
+    rows = summarize(load_runs(sweep))
     assert {r["metric"] for r in rows} == {"episode_reward_mean"}  # no predator columns: only the reward
     labels = [r["label"] for r in rows]
     sizes = ["naive size=1", "naive size=5", "max_reward size=1", "max_reward size=5"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -20,12 +21,13 @@ from torchrl.objectives.value import GAE
 
 from marl_sp.envs import make_env
 from marl_sp.envs.stats import mean_records
+from marl_sp.envs.tasks import make_task
 from marl_sp.evaluate import load_policies, play
 from marl_sp.models import MLP
 from marl_sp.ppo import GroupLearner, PPOSettings, RLlibClipPPOLoss
 from marl_sp.run import load_checkpoint
 from marl_sp.scripted import UniformRandomPolicy
-from marl_sp.train import train
+from marl_sp.train import progress_fields, train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -48,10 +50,11 @@ def test_predators_learn_to_hunt_on_map_20(make_cfg, tmp_path):
     train(cfg, tmp_path)
     env = make_env("adversarial_pursuit", num_envs=4, seed=123, map_size=20)
     trained = load_policies(tmp_path, env)
-    hunt = mean_records(play(env, trained, "adversarial_pursuit"))
+    task = make_task({"name": "adversarial_pursuit"})
+    hunt = mean_records(play(env, trained, task))
     random_predators = {**trained, "predator": UniformRandomPolicy.for_env(env, "predator")}
     env.set_seed(123)
-    baseline = mean_records(play(env, random_predators, "adversarial_pursuit"))
+    baseline = mean_records(play(env, random_predators, task))
     print(f"trained: {hunt}\nrandom predators: {baseline}")
     assert hunt["predator/hit_rate"] >= 0.15, "predators must land at least 15% of their attacks"
     assert hunt["predator/hits"] > baseline["predator/hits"], "and hit more than random predators"
@@ -340,3 +343,27 @@ def test_wandb_groups_tell_env_map_algo_scheme_role_and_size_apart(make_cfg):
     assert group("selfplay=naive", "selfplay/role=restart", "selfplay.size=5") == (
         "adversarial_pursuit-map45-ppo_fast-naive-restart-size5"
     )
+
+
+def test_the_saved_config_records_the_worlds_that_ran(make_cfg, tmp_path):
+    # one iteration of 8 worlds (200 / 25), each playing one 25-step episode
+    cfg = make_cfg(*TINY, "algo.rollout_fragment=25", "env.max_cycles=25", "total_env_steps=200")
+    assert "num_envs" not in cfg.env  # no knob the trainer would override
+    row = train(cfg, tmp_path)
+    assert row["episodes"] == 8  # the last row's means are over one episode per world
+    saved = load_checkpoint(tmp_path / "checkpoints" / "last.pt")["config"]
+    status = json.loads((tmp_path / "run.json").read_text())
+    for config in (saved, status["config"]):
+        assert config["env"]["num_envs"] == 8 and config["env"]["return_state"] is False
+
+
+def test_progress_bar_shows_the_tasks_metrics():
+    row = {
+        "env_steps_per_s": 1234.4,
+        "episode_reward_mean": -5.24,
+        "predator/hits": 7.0,
+        "predator/hit_rate": 0.25,
+    }
+    shown = progress_fields(row, make_task({"name": "adversarial_pursuit"}))
+    assert shown == {"steps/s": "1,234", "reward": "-5.2", "hits": "7", "hit-rate": "0.25"}
+    assert progress_fields(row, make_task({"name": "battle"})) == {"steps/s": "1,234", "reward": "-5.2"}

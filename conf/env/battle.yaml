@@ -2,7 +2,6 @@
 _target_: marl_sp.envs.make_env
 name: battle
 backend: magent
-num_envs: 8
 seed: ${seed}
 device: ${device}
 return_state: false

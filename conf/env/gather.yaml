@@ -2,7 +2,6 @@
 _target_: marl_sp.envs.make_env
 name: gather
 backend: magent
-num_envs: 1
 seed: ${seed}
 device: ${device}
 return_state: false

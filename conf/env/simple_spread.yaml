@@ -5,7 +5,6 @@ defaults:
 _target_: marl_sp.envs.make_env
 name: simple_spread
 backend: pettingzoo
-num_envs: 4
 seed: ${seed}
 device: ${device}
 N: 3

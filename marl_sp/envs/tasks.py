@@ -1,0 +1,226 @@
+"""Tasks: what is specific to one env, in one place (as BenchMARL keeps it per task).
+
+A ``Task`` holds an env's extra episode statistics, the metrics the progress bar and the report show (with
+their default thresholds), and its cross-play setup (which two groups meet, what ranks them, the fixed
+reference policies). ``make_task(env_cfg)`` picks it by the env's name; every env without a task of its own
+gets the generic ``Task``: the episode returns only, and cross-play between its two groups if it has two.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from marl_sp.scripted import UniformRandomPolicy
+
+REWARD = "episode_reward_mean"
+
+
+@dataclass(frozen=True)
+class Metric:
+    """A per-iteration metric (a ``metrics.csv`` column) as the report and the progress bar show it.
+
+    ``short`` names it in the progress bar and in the report's ``--threshold-<short>`` flag; ``fmt``, when
+    set, puts it in the progress bar; ``title``, when set, gives it a panel in the report's fig2.
+    """
+
+    key: str
+    short: str
+    ylabel: str
+    threshold: float | None = None
+    title: str | None = None
+    fmt: str | None = None
+
+
+@dataclass(frozen=True)
+class CrossPlay:
+    """Two groups that meet in cross-play: every row group policy against every column group policy.
+
+    ``scores`` are (short name, per-episode record key, title) of the tabulated statistics, the first of
+    which ranks the matches (higher is better for the row group, lower for the column group);
+    ``sides`` name the two groups' policies in tables and figures; ``references`` are the fixed policies
+    (label -> module) each group also fields, by group.
+    """
+
+    groups: tuple[str, str]
+    sides: tuple[str, str]
+    scores: tuple[tuple[str, str, str], ...]
+    references: dict[str, dict[str, nn.Module]] = field(default_factory=dict)
+
+
+class Task:
+    """An env without statistics of its own: episode returns (``marl_sp.envs.stats``) and nothing more."""
+
+    def __init__(self, env_cfg: Mapping[str, Any]) -> None:
+        self.name = str(env_cfg["name"])
+
+    @property
+    def metrics(self) -> tuple[Metric, ...]:
+        return (
+            Metric(REWARD, "reward", "episode reward (sum over all agents)", title=_REWARD_TITLE, fmt=".1f"),
+        )
+
+    # ------------------------------------------------ episode statistics
+
+    def batch_keys(self) -> list[tuple[str, ...]]:
+        """The batch entries ``step_counts`` reads."""
+        return []
+
+    def step_counts(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        """Per-world, per-step quantities ``[num_envs, T]`` that are summed over each episode."""
+        return {}
+
+    def episode_stats(self, record: dict[str, float], sums: dict[str, float]) -> dict[str, float]:
+        """One finished episode's statistics, from its returns (``record``) and its ``step_counts`` sums."""
+        return {}
+
+    # ------------------------------------------------ cross-play
+
+    def crossplay(self, env) -> CrossPlay | None:
+        """Two groups meet, ranked by the first one's team return, each also against uniform random play."""
+        groups = list(env.group_map)
+        if len(groups) != 2:
+            return None
+        first, second = groups
+        return CrossPlay(
+            groups=(first, second),
+            sides=(first, second),
+            scores=(("team_return", f"{first}/team_return", f"{first}'s team return per episode"),),
+            references={g: {"random": UniformRandomPolicy.for_env(env, g)} for g in groups},
+        )
+
+
+_REWARD_TITLE = "Mean episode reward (sum over all agents, RLlib's episode_reward_mean)"
+
+
+class AdversarialPursuit(Task):
+    """MAgent2 Adversarial Pursuit: predators' attacks and hits, and cross-play predators vs prey.
+
+    An attack costs the predator ``tag_penalty``; a hit (an attack that lands on a prey) gives it +1 and
+    the prey -1, so per episode
+
+        predators' sum = hits + tag_penalty * attacks,  prey's sum = -hits,  all = tag_penalty * attacks,
+
+    and hits follow from the predators' return and the number of attack actions.
+    """
+
+    GROUP = "predator"
+    #: MAgent2 numbers a predator's moves (step radius 1: 5 cells) before its attacks; the engine's
+    #: ``get_view2attack`` reports the same base (tests/test_envs.py).
+    ATTACK_BASE = 5
+    TAG_PENALTY = -0.2  # MAgent2's default
+
+    def __init__(self, env_cfg: Mapping[str, Any]) -> None:
+        super().__init__(env_cfg)
+        self.tag_penalty = float(env_cfg.get("tag_penalty", self.TAG_PENALTY))
+
+    @property
+    def metrics(self) -> tuple[Metric, ...]:
+        g = self.GROUP
+        (reward,) = super().metrics
+        return (
+            Metric(reward.key, reward.short, reward.ylabel, -700.0, reward.title, reward.fmt),
+            Metric(
+                f"{g}/hits",
+                "hits",
+                "hits per episode (count)",
+                1000.0,
+                f"Predator hits per episode ({g}/hits)",
+                ".0f",
+            ),
+            Metric(f"{g}/hit_rate", "hit-rate", "hits per attack (fraction)", 0.5, fmt=".2f"),
+            Metric(f"{g}/team_return", "team-return", "predator team return per episode", 0.0),
+        )
+
+    def batch_keys(self) -> list[tuple[str, ...]]:
+        return [(self.GROUP, "action"), (self.GROUP, "mask")]
+
+    def step_counts(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        attacked = batch.get((self.GROUP, "action")) >= self.ATTACK_BASE
+        mask = batch.get((self.GROUP, "mask"), None)  # dead agents' actions do not count
+        if mask is not None:
+            attacked &= mask
+        return {"attacks": attacked.sum(-1).double()}
+
+    def episode_stats(self, record: dict[str, float], sums: dict[str, float]) -> dict[str, float]:
+        g, attacks = self.GROUP, sums["attacks"]
+        hits = float(round(record[f"{g}/team_return"] - self.tag_penalty * attacks))
+        return {
+            f"{g}/attacks": attacks,
+            f"{g}/hits": hits,
+            f"{g}/hit_rate": hits / attacks if attacks else 0.0,
+        }
+
+    def crossplay(self, env) -> CrossPlay:
+        g = self.GROUP
+        return CrossPlay(
+            groups=(g, "prey"),
+            sides=("predators", "prey"),
+            scores=(
+                ("hits", f"{g}/hits", "Hits per episode"),
+                ("team_return", f"{g}/team_return", "Predators' team return per episode"),
+                ("hit_rate", f"{g}/hit_rate", "Hits per attack"),
+            ),
+            references={
+                g: {
+                    "greedy (scripted)": GreedyPredator.for_env(env),
+                    "random": UniformRandomPolicy.for_env(env, g),
+                },
+                "prey": {"random": UniformRandomPolicy.for_env(env, "prey")},
+            },
+        )
+
+
+class GreedyPredator(nn.Module):
+    """Adversarial Pursuit's scripted predator: attack a prey in reach, else move at random.
+
+    ``view2attack`` is MAgent2's map from view cells to attack actions (``get_view2attack``); the
+    observation's channel 3 marks the other team's presence.
+    """
+
+    def __init__(self, group: str, view2attack: torch.Tensor, attack_base: int, n_moves: int = 5) -> None:
+        super().__init__()
+        self.group, self.n_moves = group, n_moves
+        cells = (view2attack >= 0).nonzero()
+        self.register_buffer("rows", cells[:, 0])
+        self.register_buffer("cols", cells[:, 1])
+        self.register_buffer("actions", attack_base + view2attack[cells[:, 0], cells[:, 1]].long())
+
+    @classmethod
+    def for_env(cls, env, group: str = AdversarialPursuit.GROUP) -> GreedyPredator:
+        """From the native backend's engine (``MAgentEnv``)."""
+        engine = env.worlds[0].env
+        handle = next(g.handle for g in env.groups if g.name == group)
+        _, view2attack = engine.get_view2attack(handle)
+        return cls(group, torch.as_tensor(view2attack), AdversarialPursuit.ATTACK_BASE)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        obs = td.get((self.group, "observation"))
+        prey_in_reach = obs[..., self.rows, self.cols, 3] > 0  # [..., n_agents, n_cells]
+        moves = torch.randint(0, self.n_moves, obs.shape[:-3], device=obs.device)
+        first = prey_in_reach.float().argmax(-1)
+        attack = self.actions[first]
+        td.set((self.group, "action"), torch.where(prey_in_reach.any(-1), attack, moves))
+        return td
+
+
+TASKS: dict[str, type[Task]] = {"adversarial_pursuit": AdversarialPursuit}
+
+
+def make_task(env_cfg: Mapping[str, Any]) -> Task:
+    """The task of an env config (its ``name`` picks it; the generic ``Task`` for envs without one)."""
+    return TASKS.get(str(env_cfg["name"]), Task)(env_cfg)
+
+
+def known_metrics() -> dict[str, Metric]:
+    """Every task's metrics by key (the report's threshold flags), the generic reward first."""
+    out: dict[str, Metric] = {}
+    for task in (Task, *TASKS.values()):
+        for metric in task({"name": ""}).metrics:
+            out.setdefault(metric.key, metric)
+    return out
