@@ -12,6 +12,7 @@ from marl_sp.envs import MAGENT_ENVS, PETTINGZOO_ENVS, make_env, make_parallel_e
 from marl_sp.envs.pettingzoo import resolve_module
 from marl_sp.envs.stats import EpisodeStats, mean_records
 from marl_sp.envs.tasks import AdversarialPursuit, make_task
+from marl_sp.evaluate import cross_play
 
 # Small maps keep every env fast; each still has agents of every group.
 SMALL = {
@@ -234,3 +235,7 @@ def test_a_generic_task_adds_no_statistics_and_crossplays_its_two_groups():
     setup = task.crossplay(env)
     assert sorted(setup.groups) == groups and setup.scores[0][1] == f"{setup.groups[0]}/team_return"
     assert all(set(refs) == {"random"} for refs in setup.references.values())
+    rows, columns = (setup.references[g] for g in setup.groups)
+    (result,) = cross_play(env, rows, columns, task=task, setup=setup, episodes_per_world=1, seed=0)
+    assert result["episodes"] == 2
+    assert result["team_return_mean"] == pytest.approx(np.mean(result["per_episode_team_return"]))
