@@ -29,7 +29,7 @@ from marl_sp.config import build, check_config, check_selfplay, resolve_train_gr
 from marl_sp.envs.stats import EpisodeStats, mean_records
 from marl_sp.envs.tasks import Task, make_task
 from marl_sp.loggers import CSVLogger
-from marl_sp.ppo import GroupLearner
+from marl_sp.ppo import GroupLearner, PPOSettings
 from marl_sp.run import EXIT_STOPPED, RunDir
 from marl_sp.selfplay.selfplay import make_selfplay
 
@@ -264,7 +264,7 @@ def _extra_loggers(cfg: DictConfig, run_dir: Path, saved: dict | None) -> list:
     return [make_logger(run_dir=str(run_dir), run_config=config, resume_id=resume_id)]
 
 
-def record_derived(cfg: DictConfig, algo, model) -> None:
+def record_derived(cfg: DictConfig, algo: PPOSettings, model: torch.nn.Module) -> None:
     """Write what the run derives into its config, so the saved config (checkpoint, run.json, wandb) shows
     what ran: the number of worlds (``frames_per_batch / rollout_fragment``) and whether the env returns
     the global state (the model's need)."""

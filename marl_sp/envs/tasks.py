@@ -19,6 +19,7 @@ from torch import nn
 from marl_sp.scripted import UniformRandomPolicy
 
 REWARD = "episode_reward_mean"
+_REWARD_TITLE = "Mean episode reward (sum over all agents, RLlib's episode_reward_mean)"
 
 
 @dataclass(frozen=True)
@@ -93,9 +94,6 @@ class Task:
             scores=(("team_return", f"{first}/team_return", f"{first}'s team return per episode"),),
             references={g: {"random": UniformRandomPolicy.for_env(env, g)} for g in groups},
         )
-
-
-_REWARD_TITLE = "Mean episode reward (sum over all agents, RLlib's episode_reward_mean)"
 
 
 class AdversarialPursuit(Task):
