@@ -172,32 +172,45 @@ def write_outputs(results: list[dict], rated: dict, setup: CrossPlay, out: Path)
 
 
 def heatmap(rows: list[str], columns: list[str], cell: dict, setup: CrossPlay, path: Path) -> None:
-    """The ranking score of every pair."""
+    """The ranking score of every pair. The colour scale spans the trained policies' block: the reference
+    players (random play is far weaker than anything trained) sit apart, after a white line, their cells
+    clipped to the scale's ends with the exact numbers written in."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    is_reference = [set(setup.references.get(g, {})) for g in setup.groups]
+    rows = [p for p in rows if p not in is_reference[0]] + [p for p in rows if p in is_reference[0]]
+    columns = [q for q in columns if q not in is_reference[1]] + [q for q in columns if q in is_reference[1]]
+    trained_rows = sum(p not in is_reference[0] for p in rows)
+    trained_columns = sum(q not in is_reference[1] for q in columns)
     short, _, title = setup.scores[0]
     values = np.array([[cell[p, q][f"{short}_mean"] for q in columns] for p in rows])
+    block = values[:trained_rows, :trained_columns]
+    scale = block if block.size else values
+    vmin, vmax = float(scale.min()), float(scale.max())
+    if vmin == vmax:
+        vmin, vmax = vmin - 1, vmax + 1
     fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(columns), 1.2 + 0.6 * len(rows)))
-    image = ax.imshow(values, cmap="viridis", aspect="auto")
+    image = ax.imshow(values, cmap="viridis", aspect="auto", vmin=vmin, vmax=vmax)
     ax.set_xticks(range(len(columns)), columns, rotation=30, ha="right")
     ax.set_yticks(range(len(rows)), rows)
-    ax.set_xlabel(f"{setup.sides[1]} policy")
+    for label in ax.get_xticklabels()[trained_columns:] + ax.get_yticklabels()[trained_rows:]:
+        label.set_fontstyle("italic")
+    if 0 < trained_rows < len(rows):
+        ax.axhline(trained_rows - 0.5, color="w", lw=4)
+    if 0 < trained_columns < len(columns):
+        ax.axvline(trained_columns - 0.5, color="w", lw=4)
+    ax.set_xlabel(f"{setup.sides[1]} policy (references in italics)")
     ax.set_ylabel(f"{setup.sides[0]} policy")
     ax.set_title(f"Cross-play: {title}")
+    middle = (vmin + vmax) / 2
     for i in range(len(rows)):
         for j in range(len(columns)):
-            ax.text(
-                j,
-                i,
-                f"{values[i, j]:.0f}",
-                ha="center",
-                va="center",
-                color="w" if values[i, j] < values.max() / 2 else "k",
-            )
-    fig.colorbar(image, ax=ax, label=short.replace("_", " "))
+            value = values[i, j]
+            ax.text(j, i, f"{value:,.0f}", ha="center", va="center", color="w" if value < middle else "k")
+    fig.colorbar(image, ax=ax, label=f"{short.replace('_', ' ')} (scale: trained policies)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
