@@ -177,8 +177,11 @@ def test_schemes_train_end_to_end_and_log_every_decision(make_cfg, tmp_path, sch
     assert {"predator/menagerie_size", "predator/sampled_id", "predator/menagerie_reward_mean"} <= set(
         rows[-1]
     )
-    if scheme == "naive":  # fifo: one admission per iteration
-        assert sum(e["event"] == "admit" for e in events) == 1 + len(rows)
+    # the initial policy is admitted once: the first batch (its own) scores it instead of admitting a copy
+    scored = [e for e in events if e["event"] == "score"]
+    assert [(e["iteration"], e["id"]) for e in scored] == [(1, 0)] and scored[0]["reward"] is not None
+    if scheme == "naive":  # fifo: one admission per iteration from the second on, plus the initial policy
+        assert sum(e["event"] == "admit" for e in events) == len(rows)
 
 
 def test_menagerie_snapshots_are_the_parameters_that_collected_and_survive_resume(make_cfg, tmp_path):
@@ -201,20 +204,21 @@ def test_menagerie_snapshots_are_the_parameters_that_collected_and_survive_resum
     menagerie = Menagerie(5, tmp_path / "menagerie" / "predator")
     menagerie.load_state_dict(saved)
     by_iteration = {m.iteration: m for m in menagerie}
-    assert sorted(by_iteration) == [0, 1, 2, 3]
+    assert sorted(by_iteration) == [0, 2, 3]  # iteration 1 collected with the initial policy, member 0
     for iteration in (2, 3):
         params = by_iteration[iteration].params.flatten_keys(".")
         for key, value in actors[iteration - 1].items():
             assert torch.equal(params[key], value), f"snapshot of iteration {iteration}: {key}"
-    assert all(m.reward == m.reward for m in menagerie.members[1:]), "admitted snapshots carry their reward"
+    assert all(m.reward == m.reward for m in menagerie.members), "every member carries its reward"
 
 
 def test_a_draw_evicted_before_the_checkpoint_still_plays_after_resume(tmp_path):
     role = Opponents(frozen_share=0.5, resample_every=100)
     env, learners, actor, sp, batches = setup(role, tmp_path)
     sp.start(iteration=0)  # draws the initial policy (id 0), which stays the draw for 100 iterations
+    sp.menagerie.members[0].reward = -1e9  # ranked lowest, so the gate evicts it once the menagerie is full
     drawn = sp.sampled.params.clone()
-    for iteration in range(1, 6):  # fifo-like max_reward admissions push id 0 out of the size-4 menagerie
+    for iteration in range(1, 6):  # admissions at iterations 2-5 overfill the size-4 menagerie: id 0 goes
         batch = next(batches)
         sp.after_collection(iteration, batch)
         learners["predator"].update(batch)

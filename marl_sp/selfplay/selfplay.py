@@ -73,6 +73,9 @@ class SelfPlay:
         first = self.menagerie.snapshot(self.actor.current, iteration, math.nan)
         self.menagerie.add(first)
         self._log(iteration, "admit", first, math.nan)
+        # The first batch is collected by exactly these parameters: it scores this member rather than
+        # admitting a second copy of it (which naive sampling would then draw twice as often).
+        self.restarted_from = first.id
         self.resample(iteration)
 
     def after_collection(self, iteration: int, batch: TensorDictBase) -> dict[str, float]:
@@ -82,8 +85,12 @@ class SelfPlay:
         smoothed = sum(self.rewards) / len(self.rewards)
         if self.sampled is not None:
             self.sampler.observe(self.sampled, reward)
-        if self.restarted_from is not None:
-            self.restarted_from = None  # these parameters are a member already: nothing to gate
+        if self.restarted_from is not None:  # these parameters are a member already: nothing to gate
+            member = next((m for m in self.menagerie if m.id == self.restarted_from), None)
+            if member is not None and math.isnan(member.reward):  # the initial policy's reward, now known
+                member.reward = smoothed
+                self._log(iteration, "score", member, smoothed)
+            self.restarted_from = None
         else:
             candidate = self.menagerie.snapshot(self.actor.current, iteration, smoothed)
             for event, snapshot in self.gate.curate(self.menagerie, candidate):
