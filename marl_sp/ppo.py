@@ -8,6 +8,7 @@ advantages standardised once per group batch, and one Adam optimizer.
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 
 import torch
@@ -345,9 +346,13 @@ class GroupLearner:
                     steps.append(self.sgd_step(data[index]).select(*self.LOGGED, "loss", strict=False))
         except (RuntimeError, ValueError) as err:  # torch's distributions refuse non-finite parameters
             failure = err
-        outputs = torch.stack(steps) if steps else None  # [sgd steps]
-        finite = torch.isfinite(outputs.get("loss")) if steps else torch.ones(1, dtype=torch.bool)
-        steps_per_epoch = max(1, rows // size + bool(rows % size))
+        steps_per_epoch = max(1, math.ceil(rows / size))
+        if not steps:  # nothing to learn from (no transition of the current policy), or step 1 failed
+            if failure is not None:
+                raise failure
+            return {**stats, "sgd_steps": 0.0}
+        outputs = torch.stack(steps)  # [sgd steps]
+        finite = torch.isfinite(outputs.get("loss"))
         if not bool(finite.all()):  # the one sync of the update
             self._restore(backup)
             bad = int((~finite).nonzero()[0])

@@ -28,6 +28,7 @@ from marl_sp.config import build, check_config, check_selfplay, resolve_train_gr
 from marl_sp.envs.stats import EpisodeStats, mean_records
 from marl_sp.envs.tasks import Task, make_task
 from marl_sp.loggers import CSVLogger
+from marl_sp.models import ModelFactory
 from marl_sp.ppo import GroupLearner, PPOSettings
 from marl_sp.run import EXIT_STOPPED, RunDir
 from marl_sp.selfplay.selfplay import collection_policy, make_selfplay
@@ -100,9 +101,8 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
     recent = deque(maxlen=algo.num_envs)  # episodes behind each row's means, as RLlib smooths
     counters = {"iteration": 0, "env_steps": 0, "agent_steps": 0, "wall_s": 0.0}
     restore_checkpoint(run, saved, counters, learners, selfplay, recent)
-    loggers = [CSVLogger(run.metrics)] + _extra_loggers(cfg, run.path, saved)
-
-    config = OmegaConf.to_container(cfg, resolve=True)
+    config = OmegaConf.to_container(cfg, resolve=True)  # what ran, derived values included, as plain data
+    loggers = [CSVLogger(run.metrics)] + _extra_loggers(cfg, config, run.path, saved)
 
     def status(state: str, **fields) -> None:
         # the config too: Hydra rewrites .hydra/ before any lock is taken, even for a writer refused later
@@ -111,7 +111,7 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
         )
 
     def save() -> None:
-        save_checkpoint(run, cfg, counters, learners, selfplay, recent, loggers)
+        save_checkpoint(run, config, counters, learners, selfplay, recent, loggers)
         status("running")
 
     n_agents = sum(len(agents) for agents in env.group_map.values())
@@ -233,7 +233,7 @@ def stop_signals() -> tuple[int, ...]:
     return tuple(signals)
 
 
-def save_checkpoint(run: RunDir, cfg, counters, learners, selfplay, recent, loggers) -> None:
+def save_checkpoint(run: RunDir, config: dict, counters, learners, selfplay, recent, loggers) -> None:
     """Everything a resumed run needs, as plain data (loads with ``weights_only=True``).
 
     Snapshot parameters live in the menagerie's folders; the checkpoint lists the members, and only
@@ -242,7 +242,7 @@ def save_checkpoint(run: RunDir, cfg, counters, learners, selfplay, recent, logg
     wandb_id = next((lg.id for lg in loggers if hasattr(lg, "id")), None)
     run.save_checkpoint(
         {
-            "config": OmegaConf.to_container(cfg, resolve=True),
+            "config": config,
             "iteration": counters["iteration"],
             "counters": dict(counters),
             "learners": {g: learner.state_dict() for g, learner in learners.items()},
@@ -256,16 +256,15 @@ def save_checkpoint(run: RunDir, cfg, counters, learners, selfplay, recent, logg
         sp.menagerie.collect_garbage(keep=sp.kept_snapshots())
 
 
-def _extra_loggers(cfg: DictConfig, run_dir: Path, saved: dict | None) -> list:
+def _extra_loggers(cfg: DictConfig, config: dict, run_dir: Path, saved: dict | None) -> list:
     if cfg.logger.get("_target_") is None:
         return []
-    config = OmegaConf.to_container(cfg, resolve=True)
     resume_id = saved.get("wandb_id") if saved else None
     make_logger = build(cfg.logger, _partial_=True)  # the run config holds _target_s: not to be built
     return [make_logger(run_dir=str(run_dir), run_config=config, resume_id=resume_id)]
 
 
-def record_derived(cfg: DictConfig, algo: PPOSettings, model: torch.nn.Module) -> None:
+def record_derived(cfg: DictConfig, algo: PPOSettings, model: ModelFactory) -> None:
     """Write what the run derives into its config, so the saved config (checkpoint, run.json, wandb) shows
     what ran: the number of worlds (``frames_per_batch / rollout_fragment``) and whether the env returns
     the global state (the model's need)."""
