@@ -1,9 +1,9 @@
-# marl_sp — every target sets up .venv itself on first use, from the lock file (constraints.txt).
+# marl_sp — every target sets up .venv itself on first use, from the lock file (requirements.lock).
 SHELL := bash
 PY := .venv/bin/python
 PIP := $(PY) -m pip
 STAMP := .venv/.installed-stamp
-LOCK := constraints.txt
+LOCK := requirements.lock
 EXTRAS := dev,ray
 REPRO_DIR ?= outputs/cpu_repro
 # TORCH=cpu installs torch from PyTorch's CPU wheel index (no CUDA libraries); the default is the plain
@@ -20,14 +20,17 @@ help:  ## this list
 
 install: $(STAMP)  ## set up .venv from the lock (TORCH=cpu: torch from PyTorch's CPU index)
 
-# Every package at the version in the lock. torch goes first: a bare torch requirement in a fresh venv
-# would pull a multi-GB CUDA build. The project is built without build isolation so that setuptools, too,
-# is the locked one.
+# Exactly the lock's packages at the lock's versions (-r installs the whole list; -c keeps anything else
+# pip is asked for to those versions). torch goes first: a bare torch requirement in a fresh venv would
+# pull a multi-GB CUDA build. The project itself adds no package (--no-deps) and is built without build
+# isolation, so that setuptools, too, is the locked one.
 $(STAMP): pyproject.toml $(LOCK)
 	python3 -m venv .venv
 	$(PIP) install -q -c $(LOCK) pip setuptools
 	$(PIP) install -q -c $(LOCK) $(TORCH_FLAGS) torch
-	$(PIP) install -q -c $(LOCK) --no-build-isolation -e ".[$(EXTRAS)]"
+	$(PIP) install -q -r $(LOCK) -c $(LOCK) $(TORCH_FLAGS)
+	$(PIP) install -q --no-deps --no-build-isolation -e ".[$(EXTRAS)]"
+	$(PIP) check
 	touch $(STAMP)
 
 # A fresh resolution of pyproject's ranges in a throw-away venv, frozen into the lock.
