@@ -42,6 +42,7 @@ class RunSettings:
     checkpoint_every: int = 5
     progress: bool = True
     torch_threads: int | None = None
+    parallel_updates: bool | str = "auto"
     collector: dict | None = None
 
     def __post_init__(self) -> None:
@@ -66,6 +67,10 @@ class RunSettings:
                 raise ValueError("train_groups=[]: must name at least one group (or null: all groups)")
             if len(set(groups)) < len(groups):
                 raise ValueError(f"train_groups={groups}: must name each group once")
+        if self.parallel_updates not in ("auto", True, False):
+            raise ValueError(f"parallel_updates={self.parallel_updates!r}: choices are auto, true, false")
+        if self.parallel_updates is True and torch.device(self.device).type == "cuda":
+            raise ValueError("parallel_updates=true forks processes, which CUDA cannot: use auto or false")
         workers = (self.collector or {}).get("num_workers", 1)
         check_value("collector.num_workers", workers, int)
         _at_least("collector.num_workers", workers, 1)

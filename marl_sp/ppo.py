@@ -108,28 +108,67 @@ class RLlibClipPPOLoss(ClipPPOLoss):
     (x1.5 when the mean KL exceeds twice the target, x0.5 below half of it). The KL is exact, between the
     behaviour policy's distribution, rebuilt from the parameters the actor stored at collection time
     (categorical logits, or a Gaussian's loc and scale), and the current one.
+
+    ``forward`` computes TorchRL's clipped surrogate, entropy bonus and critic loss with TorchRL's own
+    pieces (its current-policy log-probability, entropy, value loss and masked reduction) but none of the
+    diagnostics its ``ClipPPOLoss.forward`` adds each step (ESS, ratio max and mean, approximate KL). At
+    the paper's minibatch of 128 those extras cost about a third of an SGD step; ``reference_forward``
+    is TorchRL's forward plus the KL term, and a test holds the two equal.
     """
 
     def __init__(self, *args, kl_coeff: float = 0.2, kl_target: float = 0.01, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
+        super().__init__(*args, log_explained_variance=False, **kwargs)
         self.kl_target = kl_target
         self.register_buffer("kl_coeff", torch.tensor(float(kl_coeff)))
-        self._dist = None
-
-    def _log_weight(self, tensordict, adv_shape):
-        out = super()._log_weight(tensordict, adv_shape)
-        self._dist = out[1]  # the current policy's distribution, for the KL term
-        return out
+        self.penalise_kl = kl_coeff > 0  # a coefficient of 0 stays 0; a plain bool reads no device value
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        out = super().forward(tensordict)  # works on a shallow copy: the stored parameters stay in tensordict
+        keys = self.tensor_keys
+        old = self.actor_network.module[-1].get_dist(tensordict)  # from the parameters stored at collection
+        tensordict = tensordict.clone(False)  # the actor writes its new parameters into the shallow copy
+        advantage = tensordict.get(keys.advantage)
+        log_prob, dist, _ = self._get_cur_log_prob(tensordict)
+        log_weight = (log_prob - tensordict.get(keys.sample_log_prob)).unsqueeze(-1)
+        clipped = log_weight.clamp(*self._clip_bounds)
+        gain = torch.minimum(log_weight.exp() * advantage, clipped.exp() * advantage)
+        losses = {"loss_objective": -gain}
+        out = TensorDict({"clip_fraction": (clipped != log_weight).to(log_weight.dtype).mean()})
+        if self.entropy_bonus:
+            entropy = self._get_entropy(dist, adv_shape=advantage.shape[:-1])
+            out.set("entropy", entropy.detach().mean())
+            losses["loss_entropy"] = self._weighted_loss_entropy(entropy)
+        loss_critic, value_clip_fraction, _ = self.loss_critic(tensordict)
+        losses["loss_critic"] = loss_critic
+        if value_clip_fraction is not None:
+            out.set("value_clip_fraction", value_clip_fraction)
+        for name, value in losses.items():
+            out.set(name, self._reduce_loss(value, tensordict).squeeze(-1))
+        return self._add_kl(out, old, dist, tensordict)
+
+    def reference_forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """TorchRL's own ``ClipPPOLoss.forward`` plus the KL term: what ``forward`` must equal."""
         old = self.actor_network.module[-1].get_dist(tensordict)
+        captured = {}
+        original = self._get_cur_log_prob
+
+        def capture(td, params=None):
+            log_prob, dist, composite = original(td, params)
+            captured["dist"] = dist
+            return log_prob, dist, composite
+
+        self._get_cur_log_prob = capture  # an instance attribute, removed below
+        try:
+            out = super().forward(tensordict)  # works on a shallow copy: the stored parameters stay
+        finally:
+            del self._get_cur_log_prob
+        return self._add_kl(out, old, captured["dist"], tensordict)
+
+    def _add_kl(self, out: TensorDictBase, old, new, tensordict: TensorDictBase) -> TensorDictBase:
         # Both squashed Gaussians share the same bijection, under which the KL is that of the base normals.
-        kl = kl_divergence(old, self._dist).unsqueeze(-1)
-        self._dist = None
+        kl = kl_divergence(old, new).unsqueeze(-1)
         mean_kl = self._reduce_loss(kl, tensordict, reduction="mean")
         out.set("kl", mean_kl.detach())
-        if self.kl_coeff > 0:
+        if self.penalise_kl:
             out.set("loss_kl", self.kl_coeff * mean_kl)
         return out
 
@@ -342,8 +381,10 @@ class GroupLearner:
         try:
             for _ in range(self.algo.num_epochs):
                 order = torch.randperm(rows, generator=generator, device="cpu").to(data.device)
-                for index in order.split(size):
-                    steps.append(self.sgd_step(data[index]).select(*self.LOGGED, "loss", strict=False))
+                shuffled = data[order]  # one gather per epoch; its minibatches are then slices (views)
+                for start in range(0, rows, size):
+                    out = self.sgd_step(shuffled[start : start + size])
+                    steps.append(out.select(*self.LOGGED, "loss", strict=False))
         except (RuntimeError, ValueError) as err:  # torch's distributions refuse non-finite parameters
             failure = err
         steps_per_epoch = max(1, math.ceil(rows / size))

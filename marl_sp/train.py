@@ -32,6 +32,7 @@ from marl_sp.models import ModelFactory
 from marl_sp.ppo import GroupLearner, PPOSettings
 from marl_sp.run import EXIT_STOPPED, RunDir
 from marl_sp.selfplay.selfplay import collection_policy, make_selfplay
+from marl_sp.updates import parallel_by_default, update_groups
 
 
 class RunStopped(Exception):
@@ -125,7 +126,13 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
         env_seed=env_seed,
         device=cfg.device,
     )
-    generator = torch.Generator().manual_seed(cfg.seed + start)
+    # one minibatch-order generator per group, so that the groups' updates can run side by side
+    generators = {
+        g: torch.Generator().manual_seed(cfg.seed + start + 1_000_003 * i) for i, g in enumerate(train_groups)
+    }
+    parallel = cfg.get("parallel_updates", "auto")
+    if parallel == "auto":
+        parallel = parallel_by_default(cfg.device, len(train_groups))
     bar = tqdm(total=iterations, initial=counters["iteration"], desc="train", disable=not cfg.progress)
     row: dict = {}
     batches = iter(collector)
@@ -143,7 +150,9 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
                     g: {**sp.after_collection(counters["iteration"] + 1, batch), **sp.metrics()}
                     for g, sp in selfplay.items()
                 }
-                learned = {g: learners[g].update(batch, generator) for g in train_groups}
+                learned = update_groups(
+                    {g: learners[g] for g in train_groups}, batch, generators, parallel=parallel
+                )
                 for g in train_groups:  # before the next collection samples, before a checkpoint keeps them
                     learners[g].check_finite(batch)
                 t2 = time.perf_counter()
