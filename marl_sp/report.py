@@ -3,8 +3,12 @@
 Reads every run dir up to 3 levels below the sweep dir (``marl_sp.run.find_runs``: crashed, incomplete and
 torn runs are named in a warning line and left out unless ``--include-incomplete``) and writes
 ``fig2.png`` (mean ± std over seeds per label, as the paper's Fig. 2), ``fig3.png`` (every trial per label,
-as Fig. 3), ``menagerie_size.png`` (when the sweep varies ``selfplay.size``) and ``summary.md`` /
-``summary.csv`` (final, best, steps to a threshold and collapse per label and metric).
+as Fig. 3), ``menagerie_size.png`` (when the sweep varies ``selfplay.size``), ``profiles.png`` (performance
+profiles of the final values over seeds), ``summary.md`` / ``summary.csv`` (final, best, steps to a threshold,
+collapse, and the IQM of the final value and of the area under the curve with 95% CIs, per label and
+metric), ``comparisons.csv`` (the probability of improvement of each label over each other, with its CI),
+the paper's claims with a verdict each in ``summary.md``, and the gate's activity per run in ``gate.csv``
+and ``gate.png``. The statistics and the verdict rules are in ``marl_sp.stats``.
 """
 
 from __future__ import annotations
@@ -22,8 +26,9 @@ import numpy as np
 from matplotlib.figure import Figure  # a bare Figure renders with Agg and leaves pyplot's state alone
 from matplotlib.ticker import FuncFormatter
 
+from marl_sp import stats
 from marl_sp.envs.tasks import REWARD, Metric, known_metrics, make_task
-from marl_sp.run import Run, assign_labels, find_runs, selfplay_sizes, usable_runs
+from marl_sp.run import Run, RunDir, assign_labels, find_runs, read_jsonl, selfplay_sizes, usable_runs
 
 STEPS_LABEL = "environment steps (all worlds)"
 ENDED = "episodes_this_iteration"  # episodes that ended in a row's iteration
@@ -109,10 +114,11 @@ def aligned(runs: list[Run], metric: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def nan_mean_std(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and population std (ddof=0) over runs (axis 0), ignoring NaN; NaN where no run has a value."""
+    """Mean and sample std (ddof=1) over runs (axis 0), ignoring NaN; NaN where no run has a value (and
+    the std NaN where only one has)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN steps before the first episode ends
-        return np.nanmean(values, axis=0), np.nanstd(values, axis=0)
+        return np.nanmean(values, axis=0), np.nanstd(values, axis=0, ddof=1)
 
 
 def steps_to(steps: np.ndarray, values: np.ndarray, threshold: float) -> float:
@@ -134,12 +140,25 @@ def collapsed(values: np.ndarray) -> bool:
 
 
 def _mean_std(xs: list[float]) -> tuple[float, float]:
-    return (float(np.mean(xs)), float(np.std(xs))) if xs else (math.nan, math.nan)
+    """Mean and sample std (ddof=1; NaN for one value)."""
+    if not xs:
+        return math.nan, math.nan
+    return float(np.mean(xs)), float(np.std(xs, ddof=1)) if len(xs) > 1 else math.nan
 
 
-def summarize_metric(label: str, runs: list[Run], metric: str, threshold: float | None) -> dict[str, Any]:
+def summarize_metric(
+    label: str,
+    runs: list[Run],
+    metric: str,
+    threshold: float | None,
+    reps: int = stats.REPS,
+    seed: int = stats.SEED,
+) -> dict[str, Any]:
     """One summary row: a metric over the seeds of one trial group."""
     series = [valid(r, metric) for r in runs]
+    scalars = [stats.run_scalars(s, v) for s, v in series]
+    final_iqm = stats.iqm([x["final"] for x in scalars], reps, seed)
+    auc_iqm = stats.iqm([x["auc"] for x in scalars], reps, seed)
     final = _mean_std([float(v[-1]) for _, v in series])
     best = _mean_std([float(v.max()) for _, v in series])
     drop = _mean_std([max_drop(v) for _, v in series])
@@ -159,13 +178,27 @@ def summarize_metric(label: str, runs: list[Run], metric: str, threshold: float 
         "max_drop_mean": drop[0],
         "max_drop_std": drop[1],
         "collapsed": sum(collapsed(v) for _, v in series),
+        "iqm": final_iqm.point,  # of the final value
+        "iqm_ci_low": final_iqm.low,
+        "iqm_ci_high": final_iqm.high,
+        "auc_mean": _mean_std([x["auc"] for x in scalars])[0],
+        "auc_std": _mean_std([x["auc"] for x in scalars])[1],
+        "auc_iqm": auc_iqm.point,
+        "auc_iqm_ci_low": auc_iqm.low,
+        "auc_iqm_ci_high": auc_iqm.high,
     }
 
 
-def summarize(runs: list[Run], thresholds: dict[str, float] | None = None) -> list[dict[str, Any]]:
+def summarize(
+    runs: list[Run],
+    thresholds: dict[str, float] | None = None,
+    reps: int = stats.REPS,
+    seed: int = stats.SEED,
+) -> list[dict[str, Any]]:
     """The rows of summary.csv: per trial group and per metric of the runs' tasks that its runs have.
 
-    ``thresholds`` override the tasks' defaults (``default_thresholds``) for the metrics they name.
+    ``thresholds`` override the tasks' defaults (``default_thresholds``) for the metrics they name;
+    ``reps`` and ``seed`` are the bootstraps' (``marl_sp.stats``).
     """
     thresholds = default_thresholds(runs) | (thresholds or {})
     rows = []
@@ -173,7 +206,150 @@ def summarize(runs: list[Run], thresholds: dict[str, float] | None = None) -> li
         for metric in metrics_of(runs):
             having = [r for r in members if has_metric(r, metric)]
             if having:
-                rows.append(summarize_metric(group, having, metric, thresholds.get(metric)))
+                rows.append(summarize_metric(group, having, metric, thresholds.get(metric), reps, seed))
+    return rows
+
+
+def scalars_of(runs: list[Run], metric: str) -> dict[str, dict[str, list[float]]]:
+    """Per trial group, each per-run scalar of ``marl_sp.stats.run_scalars`` as a list over its runs that
+    have the metric."""
+    out: dict[str, dict[str, list[float]]] = {}
+    for group, members in groups_of(runs).items():
+        per_run = [stats.run_scalars(*valid(r, metric)) for r in members if has_metric(r, metric)]
+        if per_run:
+            out[group] = {k: [x[k] for x in per_run] for k in stats.SCALARS}
+    return out
+
+
+#: What comparisons.csv compares: the final value and the area under the curve of every metric, and for
+#: the claims' metric also the scalars its verdicts read.
+COMPARED = ("final", "auc")
+
+
+COMPARISON_FIELDS = [
+    "scheme_x",
+    "scheme_y",
+    "metric",
+    "statistic",
+    "probability_of_improvement",
+    "ci_low",
+    "ci_high",
+    "seeds_x",
+    "seeds_y",
+]
+
+
+def comparisons(
+    runs: list[Run], claims_metric: str = REWARD, reps: int = stats.REPS, seed: int = stats.SEED
+) -> list[dict[str, Any]]:
+    """The rows of comparisons.csv: for each metric and compared scalar, the probability of improvement
+    of every group over every other (both orders: the second is 1 − the first, CI flipped)."""
+    rows = []
+    for metric in metrics_of(runs):
+        scalars = scalars_of(runs, metric)
+        compared = stats.SCALARS if metric == claims_metric else COMPARED
+        groups = list(scalars)
+        for i, x in enumerate(groups):
+            for y in groups[i + 1 :]:
+                for key in compared:
+                    p = stats.probability_of_improvement(scalars[x][key], scalars[y][key], reps, seed)
+                    for a, b, q in ((x, y, p), (y, x, stats.flipped(p))):
+                        rows.append(
+                            {
+                                "scheme_x": a,
+                                "scheme_y": b,
+                                "metric": metric,
+                                "statistic": key,
+                                "probability_of_improvement": q.point,
+                                "ci_low": q.low,
+                                "ci_high": q.high,
+                                "seeds_x": len(scalars[a][key]),
+                                "seeds_y": len(scalars[b][key]),
+                            }
+                        )
+    return rows
+
+
+def scheme_groups(runs: list[Run]) -> dict[str, str | None]:
+    """The trial group the claims read for each of the paper's schemes: its first (in the runs' order)."""
+    first: dict[str, str] = {}
+    for r in runs:
+        first.setdefault(r.scheme, r.group)
+    return {s: first.get(s) for s in ("none", "naive", "max_reward")}
+
+
+def paper_claims(
+    runs: list[Run],
+    claims_metric: str = REWARD,
+    reps: int = stats.REPS,
+    seed: int = stats.SEED,
+    min_seeds: int = stats.MIN_SEEDS,
+) -> list[stats.Claim]:
+    """The paper's claims on ``claims_metric``, a verdict each (``marl_sp.stats.claims``)."""
+    scalars = scalars_of(runs, claims_metric)
+    g = {s: (name if name in scalars else None) for s, name in scheme_groups(runs).items()}
+    return stats.claims(scalars, g["none"], g["naive"], g["max_reward"], reps, seed, min_seeds)
+
+
+# ---------------------------------------------------------------- gate activity
+
+GATE_FIELDS = (
+    "run",
+    "label",
+    "seed",
+    "policy_group",
+    "candidates",
+    "admits",
+    "rejects",
+    "evictions",
+    "first_reject_iteration",
+    "first_reject_env_steps",
+)
+
+
+def gate_events(run: Run) -> list[dict[str, Any]]:
+    """The admit, reject and evict events of a run's ``menagerie.jsonl`` (none for a baseline)."""
+    records, _ = read_jsonl(RunDir(run.path).menagerie_log)
+    return [r for r in records if r.get("event") in ("admit", "reject", "evict")]
+
+
+def _steps_at(run: Run, iteration: int) -> float:
+    """The env steps at the end of an iteration, from metrics.csv; NaN if it has no such row."""
+    its = run.metrics.get("iteration")
+    if its is None:
+        return math.nan
+    hit = np.nonzero(its == iteration)[0]
+    return float(run.env_steps[hit[-1]]) if hit.size else math.nan
+
+
+def gate_rows(runs: list[Run]) -> list[dict[str, Any]]:
+    """The rows of gate.csv: per self-play run and self-play group, what the gate did with the candidates
+    (the policy after each update): admitted, rejected, and the members it evicted. The initial policy,
+    admitted at iteration 0 before any gate, counts in neither ``candidates`` nor ``admits``."""
+    rows = []
+    for run in runs:
+        if run.scheme == "none":
+            continue
+        events = gate_events(run)
+        for group in dict.fromkeys(e.get("group") for e in events):
+            mine = [e for e in events if e.get("group") == group]
+            admits = sum(e["event"] == "admit" and e["iteration"] > 0 for e in mine)
+            rejects = [e for e in mine if e["event"] == "reject"]
+            first = rejects[0]["iteration"] if rejects else None
+            rows.append(
+                {
+                    "run": run.name,
+                    "label": run.group,
+                    "seed": run.seed,
+                    "policy_group": group,
+                    "candidates": admits + len(rejects),
+                    "admits": admits,
+                    "rejects": len(rejects),
+                    "evictions": sum(e["event"] == "evict" for e in mine),
+                    "first_reject_iteration": first,
+                    "first_reject_env_steps": math.nan if first is None else _steps_at(run, first),
+                }
+            )
     return rows
 
 
@@ -246,7 +422,7 @@ def plot_fig2(runs: list[Run], path: Path) -> Path:
                 plot_band(ax, having, metric.key, styles[g], f"{g}, n={len(having)} seeds")
         _style(ax, metric.title, metric.ylabel)
         ax.legend(fontsize=8)
-    fig.suptitle("Mean over seeds, shaded ±1 std (population)", fontsize=9)
+    fig.suptitle("Mean over seeds, shaded ±1 sample std (ddof=1)", fontsize=9)
     fig.savefig(path, dpi=120)
     return path
 
@@ -311,6 +487,82 @@ def plot_menagerie_size(runs: list[Run], path: Path, metric: str = REWARD) -> Pa
     return path
 
 
+def plot_profiles(runs: list[Run], path: Path, reps: int = stats.REPS, seed: int = stats.SEED) -> Path:
+    """Performance profiles (Agarwal et al. 2021) of the final values over seeds: per group, the fraction
+    of its runs whose final value exceeds tau, against tau, with a 95% stratified-bootstrap band; a panel
+    per metric with a title in fig2."""
+    titled = [m for m in metrics_of(runs).values() if m.title]
+    metrics = [m for m in titled if any(has_metric(r, m.key) for r in runs)]
+    if not metrics:
+        raise ValueError(f"No run has any of {[m.key for m in titled]}; nothing to plot")
+    styles = _styles(list(groups_of(runs)))
+    fig = Figure(figsize=(7 * len(metrics), 5), layout="constrained")
+    for i, metric in enumerate(metrics):
+        ax = fig.add_subplot(1, len(metrics), i + 1)
+        finals = {g: x["final"] for g, x in scalars_of(runs, metric.key).items()}
+        every = np.concatenate([np.asarray(v, dtype=float) for v in finals.values()])
+        low, high = float(every.min()), float(every.max())
+        pad = 0.05 * (high - low) or max(1.0, 0.05 * abs(low))
+        taus = np.linspace(low - pad, high + pad, 101)
+        profiles, cis = stats.performance_profile(finals, taus, reps, seed)
+        for g, profile in profiles.items():
+            st = styles[g]
+            ax.plot(
+                taus, profile, color=st["color"], ls=st["ls"], lw=2, label=f"{g}, n={len(finals[g])} seeds"
+            )
+            ax.fill_between(taus, cis[g][0], cis[g][1], color=st["color"], alpha=0.15, lw=0)
+        ax.set_title(f"Performance profile: final {metric.key}", fontsize=10)
+        ax.set_xlabel(f"τ: final {metric.ylabel}")
+        ax.set_ylabel("fraction of runs with final value > τ")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(True, alpha=0.3)
+        _thousands(ax.xaxis)
+        ax.legend(fontsize=8)
+    fig.suptitle("Performance profiles over seeds, shaded 95% stratified-bootstrap CI", fontsize=9)
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def plot_gate(runs: list[Run], rows: list[dict[str, Any]], path: Path) -> Path:
+    """Gate activity: per run the candidates admitted and rejected and the members evicted (bars), and
+    the cumulative rejects against env steps (a line per run, a dot at its first reject)."""
+    fig = Figure(figsize=(max(8, 0.6 * len(rows) + 4), 8), layout="constrained")
+    bars, cumulative = fig.subplots(2, 1)
+    x = np.arange(len(rows))
+    for j, (key, colour) in enumerate(
+        (("admits", "tab:green"), ("rejects", "tab:red"), ("evictions", "0.5"))
+    ):
+        bars.bar(x + (j - 1) * 0.27, [r[key] for r in rows], 0.27, color=colour, label=key)
+    bars.set_xticks(
+        x, [f"{r['run']}" + (f" ({r['policy_group']})" if r["policy_group"] else "") for r in rows]
+    )
+    bars.tick_params(axis="x", labelrotation=30, labelsize=8)
+    bars.set_xlim(-0.7, len(rows) - 0.3)
+    bars.set_ylabel("events (count)")
+    bars.set_title("Gate decisions per run: candidates admitted, rejected; members evicted", fontsize=10)
+    bars.grid(True, axis="y", alpha=0.3)
+    bars.legend(fontsize=8)
+    styles = _styles(list(groups_of(runs)))
+    by_name = {r.name: r for r in runs}
+    for row in rows:
+        run = by_name[row["run"]]
+        its = [
+            e["iteration"]
+            for e in gate_events(run)
+            if e["event"] == "reject" and e.get("group") == row["policy_group"]
+        ]
+        steps = np.concatenate([[0.0], [_steps_at(run, i) for i in its], [float(run.env_steps[-1])]])
+        counts = np.concatenate([[0], np.arange(1, len(its) + 1), [len(its)]])
+        st = styles[run.group]
+        cumulative.step(steps, counts, where="post", color=st["color"], ls=st["ls"], lw=1.2, label=row["run"])
+        if its:
+            cumulative.plot(steps[1], 1, marker=st["marker"], color=st["color"], ms=5)
+    _style(cumulative, "Cumulative rejects (a marker at each run's first)", "rejects so far (count)")
+    cumulative.legend(fontsize=7, ncol=2)
+    fig.savefig(path, dpi=120)
+    return path
+
+
 # ---------------------------------------------------------------- summary files
 
 
@@ -319,11 +571,16 @@ def _missing(x: Any) -> bool:
 
 
 def _pm(mean: float, std: float) -> str:
-    """mean ± std with as many decimals as the mean's size calls for, the same for both."""
+    """mean ± std with as many decimals as the mean's size calls for, the same for both (– for a std of
+    one seed)."""
     if _missing(mean):
         return "–"
     decimals = 1 if abs(mean) >= 100 else 2 if abs(mean) >= 1 else 3
-    return f"{mean:.{decimals}f} ± {std:.{decimals}f}"
+    return f"{mean:.{decimals}f} ± " + ("–" if _missing(std) else f"{std:.{decimals}f}")
+
+
+def _ci(point: float, low: float, high: float) -> str:
+    return str(stats.Interval(point, low, high)) if not _missing(point) else "–"
 
 
 def _distinct(runs: list[Run], key: str) -> str:
@@ -331,9 +588,20 @@ def _distinct(runs: list[Run], key: str) -> str:
 
 
 def markdown_summary(
-    runs: list[Run], rows: list[dict[str, Any]], sweep_dir: Path, left_out: list[Run] | None = None
+    runs: list[Run],
+    rows: list[dict[str, Any]],
+    sweep_dir: Path,
+    left_out: list[Run] | None = None,
+    claims: list[stats.Claim] | None = None,
+    compared: list[dict[str, Any]] | None = None,
+    gate: list[dict[str, Any]] | None = None,
+    claims_metric: str = REWARD,
+    reps: int = stats.REPS,
+    seed: int = stats.SEED,
+    min_seeds: int = stats.MIN_SEEDS,
 ) -> str:
-    """summary.md: a header, the runs left out and why, the definitions, then one table per metric."""
+    """summary.md: a header, the runs left out and why, the definitions, the paper's claims with their
+    verdicts, one table per metric, the comparisons of the claims' metric, and the gate's activity."""
     lines = [
         f"# Sweep summary: `{sweep_dir}`",
         "",
@@ -344,7 +612,10 @@ def markdown_summary(
         ],
         f"- env: {_distinct(runs, 'env.name')}",
         f"- algo: {_distinct(runs, 'algo.name')}",
-        "- mean ± std over seeds; std is the population std (ddof=0), so 0 with one seed",
+        "- mean ± std over seeds; std is the sample std (ddof=1), – with one seed",
+        f"- IQM: interquartile mean over seeds, [95% CI] from a stratified bootstrap of {reps} resamples "
+        f"(seed {seed}; Agarwal et al. 2021, `rliable`); AUC: area under the curve over the env steps "
+        "it spans divided by them, i.e. the run's time-averaged value",
         "- final: each run's last non-empty value; best: its maximum over the run",
         "- steps to threshold: first env_steps at which the value ≥ threshold, mean over the runs that "
         "reached it, with how many did",
@@ -353,9 +624,69 @@ def markdown_summary(
         "and best − final > 0.1 |best|, "
         "i.e. that lost more than half of what they had gained, by more than a tenth of their best",
     ]
+    if claims is not None:
+        lines += _claims_section(claims, claims_metric, runs, min_seeds)
     for metric in metrics_of(runs):
         lines += _metric_table([r for r in rows if r["metric"] == metric], metric)
+    if compared:
+        lines += _comparisons_table([c for c in compared if c["metric"] == claims_metric], claims_metric)
+    if gate is not None:
+        lines += _gate_table(gate)
     return "\n".join(lines) + "\n"
+
+
+def _claims_section(claims: list[stats.Claim], metric: str, runs: list[Run], min_seeds: int) -> list[str]:
+    used = {s: g for s, g in scheme_groups(runs).items() if g is not None}
+    out = [
+        "",
+        f"## The paper's claims, on `{metric}`",
+        "",
+        "Groups read: " + ", ".join(f"{s} = `{g}`" for s, g in used.items()) + ". "
+        "P(A > B): probability of improvement (a random run of A beats one of B; ties half) with its 95% "
+        "CI; R: IQM over seeds of the fraction of its gain a run kept at the end (smoothed curve, "
+        "`marl_sp.stats`), with its 95% CI; collapses: R's CI high < 0.5; keeps its gain: R's CI low > 0.5; "
+        f"a claim needs {min_seeds} seeds of each scheme it names.",
+        "",
+        "| claim | verdict | numbers | rule |",
+        "|---|---|---|---|",
+    ]
+    out += [f"| {c.claim} | **{c.verdict}** | {c.evidence} | {c.rule} |" for c in claims]
+    return out
+
+
+def _comparisons_table(rows: list[dict[str, Any]], metric: str) -> list[str]:
+    out = [
+        "",
+        f"## Probability of improvement on `{metric}` (comparisons.csv has every metric)",
+        "",
+        "| X | Y | statistic | P(X > Y) [95% CI] |",
+        "|---|---|---|---:|",
+    ]
+    for c in rows:
+        ci = _ci(c["probability_of_improvement"], c["ci_low"], c["ci_high"])
+        out.append(f"| {c['scheme_x']} | {c['scheme_y']} | {c['statistic']} | {ci} |")
+    return out
+
+
+def _gate_table(rows: list[dict[str, Any]]) -> list[str]:
+    out = ["", "## Gate activity (gate.csv, gate.png)", ""]
+    if not rows:
+        return [*out, "No self-play run: no gate."]
+    out += [
+        "Candidates: the policies after each update that the gate judged (the initial policy, admitted "
+        "at iteration 0, is not one).",
+        "",
+        "| run | group | candidates | admits | rejects | evictions | first reject (env steps) |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        first = r["first_reject_env_steps"]
+        first_text = "never" if r["first_reject_iteration"] is None else f"{first:,.0f}"
+        out.append(
+            f"| {r['run']} | {r['policy_group']} | {r['candidates']} | {r['admits']} | {r['rejects']} "
+            f"| {r['evictions']} | {first_text} |"
+        )
+    return out
 
 
 def _metric_table(rows: list[dict[str, Any]], metric: str) -> list[str]:
@@ -367,14 +698,17 @@ def _metric_table(rows: list[dict[str, Any]], metric: str) -> list[str]:
         "",
         f"## {metric}" + (f" (threshold ≥ {threshold:g})" if threshold is not None else ""),
         "",
-        f"| label | seeds | final | best | {header} | reached | max drop | collapsed |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        f"| label | seeds | final | final IQM [95% CI] | AUC IQM [95% CI] | best | {header} | reached "
+        "| max drop | collapsed |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         steps = r["steps_to_threshold_mean"]
         reached = "–" if r["reached"] is None else f"{r['reached']}/{r['seeds']}"
         out.append(
             f"| {r['label']} | {r['seeds']} | {_pm(r['final_mean'], r['final_std'])} "
+            f"| {_ci(r['iqm'], r['iqm_ci_low'], r['iqm_ci_high'])} "
+            f"| {_ci(r['auc_iqm'], r['auc_iqm_ci_low'], r['auc_iqm_ci_high'])} "
             f"| {_pm(r['best_mean'], r['best_std'])} | {'–' if math.isnan(steps) else f'{steps:,.0f}'} "
             f"| {reached} "
             f"| {_pm(r['max_drop_mean'], r['max_drop_std'])} | {r['collapsed']}/{r['seeds']} |"
@@ -382,10 +716,11 @@ def _metric_table(rows: list[dict[str, Any]], metric: str) -> list[str]:
     return out
 
 
-def write_csv(rows: list[dict[str, Any]], path: Path) -> Path:
-    """summary.csv, NaN and None as empty cells (as metrics.csv writes them)."""
+def write_csv(rows: list[dict[str, Any]], path: Path, fields: list[str] | None = None) -> Path:
+    """A table (summary.csv, comparisons.csv, gate.csv), NaN and None as empty cells (as metrics.csv
+    writes them); ``fields`` name the columns of an empty one."""
     with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, list(rows[0]) if rows else ["label", "metric"])
+        writer = csv.DictWriter(f, list(rows[0]) if rows else fields or ["label", "metric"])
         writer.writeheader()
         for row in rows:
             writer.writerow({k: "" if _missing(v) else v for k, v in row.items()})
@@ -401,6 +736,21 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=None, help="output dir (default: <sweep dir>/report)")
     p.add_argument(
         "--include-incomplete", action="store_true", help="also count runs that stopped before their budget"
+    )
+    p.add_argument("--reps", type=int, default=stats.REPS, help=f"bootstrap resamples (default {stats.REPS})")
+    p.add_argument(
+        "--bootstrap-seed", type=int, default=stats.SEED, help=f"the bootstraps' seed (default {stats.SEED})"
+    )
+    p.add_argument(
+        "--min-seeds",
+        type=int,
+        default=stats.MIN_SEEDS,
+        help=f"seeds per scheme below which a claim can't be told (default {stats.MIN_SEEDS})",
+    )
+    p.add_argument(
+        "--claims-metric",
+        default=REWARD,
+        help=f"the metric the paper's claims are judged on (default {REWARD}, the paper's)",
     )
     for metric in known_metrics().values():  # every task's: the sweep dir is not read yet
         p.add_argument(
@@ -425,14 +775,29 @@ def main(argv: list[str] | None = None) -> list[Path]:
     runs = load_runs(args.sweep_dir, args.include_incomplete)
     out = args.out if args.out is not None else args.sweep_dir / "report"
     out.mkdir(parents=True, exist_ok=True)
-    rows = summarize(runs, thresholds)
+    reps, seed, metric = args.reps, args.bootstrap_seed, args.claims_metric
+    rows = summarize(runs, thresholds, reps, seed)
     written = [plot_fig2(runs, out / "fig2.png"), plot_fig3(runs, out / "fig3.png")]
     if len(selfplay_sizes(runs)) > 1:
         written.append(plot_menagerie_size(runs, out / "menagerie_size.png"))
+    written.append(plot_profiles(runs, out / "profiles.png", reps, seed))
+    compared = comparisons(runs, metric, reps, seed)
+    claims = paper_claims(runs, metric, reps, seed, args.min_seeds)
+    gate = gate_rows(runs)
+    if gate:
+        written.append(plot_gate(runs, gate, out / "gate.png"))
     used = {r.path for r in runs}
     left_out = [r for r in find_runs([args.sweep_dir], max_depth=MAX_DEPTH) if r.path not in used]
-    (out / "summary.md").write_text(markdown_summary(runs, rows, args.sweep_dir, left_out))
-    written += [out / "summary.md", write_csv(rows, out / "summary.csv")]
+    md = markdown_summary(
+        runs, rows, args.sweep_dir, left_out, claims, compared, gate, metric, reps, seed, args.min_seeds
+    )
+    (out / "summary.md").write_text(md)
+    written += [
+        out / "summary.md",
+        write_csv(rows, out / "summary.csv"),
+        write_csv(compared, out / "comparisons.csv", COMPARISON_FIELDS),
+        write_csv(gate, out / "gate.csv", list(GATE_FIELDS)),
+    ]
     for path in written:
         print(path)
     return written

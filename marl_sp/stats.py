@@ -1,0 +1,317 @@
+"""The report's statistics, as Agarwal et al. 2021 ("Deep RL at the edge of the statistical precipice")
+recommend, through their ``rliable`` package: per group the interquartile mean (IQM) over seeds with a
+stratified-bootstrap 95% CI, the probability of improvement of one group over another with its CI, and
+performance profiles; and the rules that turn them into a verdict on each of the paper's claims.
+
+Every bootstrap is seeded (``seed``) and its number of resamples is a parameter (``reps``). rliable draws
+its resamples from NumPy's global generator (its ``random_state`` seeds only arch's, which it does not
+use), so each call here seeds that generator and restores its state afterwards.
+
+Per-run scalars (``run_scalars``), from a run's non-empty values v at env steps s:
+
+- ``final``: the last value;
+- ``auc``: the area under the curve divided by the steps it spans, i.e. the time-averaged value
+  (trapezoid rule); a run with one value has that value;
+- on the curve smoothed by a running mean over ``window`` = max(1, ceil(10% of its values)) values,
+  m (first smoothed value m_0, last m_end, best m_max at step s_peak):
+  ``retained`` = (m_end − m_0) / (m_max − m_0), the fraction of its gain the run kept at the end (1 if
+  it ends at its best; when it never rose above its start, 1 if it ends there and 0 otherwise);
+  ``peak_steps`` = s_peak, the env steps at which the smoothed curve is at its best;
+  ``stability`` = −max_t(max_{u≤t} m_u − m_t), minus the largest fall below its running best
+  (0 for a curve that never falls; higher is more stable).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from rliable import library as rly
+from rliable import metrics as rlm
+
+#: Bootstrap resamples unless told otherwise (rliable's examples use 2,000 for intervals and profiles).
+REPS = 2000
+SEED = 0
+CONFIDENCE = 0.95
+SMOOTHING = 0.1  # the claims' running-mean window, as a fraction of a run's values
+#: Fewer seeds than this per group and a claim can't be told: a percentile bootstrap of so few runs gives
+#: intervals far too narrow (two groups whose runs do not overlap get P = 1 with CI [1, 1] whatever n).
+MIN_SEEDS = 5
+
+SUPPORTED, CONTRADICTED, CANT_TELL = "supported", "contradicted", "can't tell at this budget"
+VERDICTS = (SUPPORTED, CONTRADICTED, CANT_TELL)
+#: The per-run scalars (``run_scalars``); comparisons use every one of them.
+SCALARS = ("final", "auc", "retained", "peak_steps", "stability")
+
+
+@contextmanager
+def seeded(seed: int) -> Iterator[None]:
+    """NumPy's global generator seeded for the block (rliable draws from it), its state restored after."""
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A point estimate and its bootstrap CI."""
+
+    point: float
+    low: float
+    high: float
+
+    def __str__(self) -> str:
+        if math.isnan(self.point):
+            return "–"
+        return f"{_fmt(self.point)} [{_fmt(self.low)}, {_fmt(self.high)}]"
+
+
+def _fmt(x: float) -> str:
+    decimals = 0 if abs(x) >= 1000 else 1 if abs(x) >= 100 else 2 if abs(x) >= 1 else 3
+    return f"{x:,.{decimals}f}"
+
+
+NAN_INTERVAL = Interval(math.nan, math.nan, math.nan)
+
+
+def _column(scores: Any) -> np.ndarray:
+    """Scores as rliable wants them, (runs, tasks): one task here."""
+    x = np.asarray(scores, dtype=float).reshape(-1)
+    return x[~np.isnan(x)].reshape(-1, 1)
+
+
+def iqm(scores: Any, reps: int = REPS, seed: int = SEED) -> Interval:
+    """The IQM over runs with its stratified-bootstrap CI (percentile method); NaN without scores."""
+    x = _column(scores)
+    if not x.size:
+        return NAN_INTERVAL
+    with seeded(seed):
+        point, ci = rly.get_interval_estimates(
+            {"x": x},
+            lambda s: np.array([rlm.aggregate_iqm(s)]),
+            reps=reps,
+            confidence_interval_size=CONFIDENCE,
+        )
+    return Interval(float(point["x"][0]), float(ci["x"][0, 0]), float(ci["x"][1, 0]))
+
+
+def probability_of_improvement(x: Any, y: Any, reps: int = REPS, seed: int = SEED) -> Interval:
+    """P(X > Y) + P(X = Y) / 2 for a run X of one group and a run Y of the other (the Mann-Whitney
+    statistic), with its CI from resampling each group's runs independently; NaN if a group has none."""
+    a, b = _column(x), _column(y)
+    if not a.size or not b.size:
+        return NAN_INTERVAL
+    with seeded(seed):
+        point, ci = rly.get_interval_estimates(
+            {"p": [a, b]},
+            lambda s, t: np.array([_poi(s, t)]),
+            reps=reps,
+            confidence_interval_size=CONFIDENCE,
+        )
+    return Interval(float(point["p"][0]), float(ci["p"][0, 0]), float(ci["p"][1, 0]))
+
+
+def _poi(x: np.ndarray, y: np.ndarray) -> float:
+    """``rliable.metrics.probability_of_improvement`` for one task, without a scipy call per resample:
+    the Mann-Whitney U over n m, i.e. the share of pairs (x, y) with x > y, ties counting half."""
+    diff = x[:, 0][:, None] - y[:, 0][None, :]
+    return float(np.mean(diff > 0) + 0.5 * np.mean(diff == 0))
+
+
+def flipped(p: Interval) -> Interval:
+    """P(Y > X) from P(X > Y): 1 − p on every resample, so the CI flips too."""
+    return Interval(1 - p.point, 1 - p.high, 1 - p.low)
+
+
+def performance_profile(
+    scores: dict[str, Any], taus: np.ndarray, reps: int = REPS, seed: int = SEED
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Per group, the fraction of its runs scoring above each tau, and its CI (2 x len(taus))."""
+    data = {k: _column(v) for k, v in scores.items() if _column(v).size}
+    with seeded(seed):
+        return rly.create_performance_profile(data, taus, reps=reps, confidence_interval_size=CONFIDENCE)
+
+
+# ---------------------------------------------------------------- per-run scalars
+
+
+def _smoothed(values: np.ndarray) -> np.ndarray:
+    window = max(1, math.ceil(SMOOTHING * len(values)))
+    return np.convolve(values, np.ones(window) / window, mode="valid")
+
+
+def run_scalars(steps: np.ndarray, values: np.ndarray) -> dict[str, float]:
+    """The per-run scalars of the module docstring, from a run's non-empty (steps, values)."""
+    if not values.size:
+        return dict.fromkeys(SCALARS, math.nan)
+    if values.size > 1:
+        auc = float(np.trapezoid(values, steps) / (steps[-1] - steps[0]))
+    else:
+        auc = float(values[0])
+    m = _smoothed(values)
+    window = values.size - m.size + 1
+    first, best, last = m[0], m.max(), m[-1]
+    if best > first:
+        retained = float((last - first) / (best - first))
+    else:
+        retained = 1.0 if last == first else 0.0
+    return {
+        "final": float(values[-1]),
+        "auc": auc,
+        "retained": retained,
+        "peak_steps": float(steps[window - 1 + int(np.argmax(m))]),
+        "stability": -float(np.max(np.maximum.accumulate(m) - m)),
+    }
+
+
+# ---------------------------------------------------------------- the paper's claims
+
+
+@dataclass
+class Claim:
+    claim: str
+    verdict: str
+    evidence: str  # the numbers behind the verdict
+    rule: str  # the rule applied
+
+
+def _better(p: Interval) -> bool:
+    return p.low > 0.5
+
+
+def _worse(p: Interval) -> bool:
+    return p.high < 0.5
+
+
+def _collapses(r: Interval) -> bool:
+    return r.high < 0.5
+
+
+def _keeps(r: Interval) -> bool:
+    return r.low > 0.5
+
+
+def claims(
+    scalars: dict[str, dict[str, list[float]]],
+    baseline: str | None,
+    naive: str | None,
+    max_reward: str | None,
+    reps: int = REPS,
+    seed: int = SEED,
+    min_seeds: int = MIN_SEEDS,
+) -> list[Claim]:
+    """One verdict per claim of the paper, from ``scalars[group][scalar]`` (a value per run) of the
+    groups named ``baseline``, ``naive``, ``max_reward`` (None where the sweep lacks the scheme).
+
+    With P(A > B) the probability of improvement on a scalar and R a group's IQM of ``retained``, each
+    with its 95% CI [low, high]: "A beats B" when P's low > 0.5, "B beats A" when P's high < 0.5; a group
+    "collapses" when R's high < 0.5 and "keeps its gain" when R's low > 0.5. A claim whose groups are not
+    all in the sweep, or have fewer than ``min_seeds`` runs, can't be told.
+    """
+
+    def poi(a: str, b: str, key: str) -> Interval:
+        return probability_of_improvement(scalars[a][key], scalars[b][key], reps, seed)
+
+    def retained(g: str) -> Interval:
+        return iqm(scalars[g]["retained"], reps, seed)
+
+    def missing(*groups: str) -> str:
+        """Why the named schemes' groups can't be used ('' if they can)."""
+        names = ("baseline", "naive", "max-reward")
+        given = dict(zip(names, (baseline, naive, max_reward), strict=True))
+        why = []
+        for n in names:
+            if n not in groups:
+                continue
+            if given[n] is None:
+                why.append(f"no {n} runs")
+            elif (k := len(scalars[given[n]]["final"])) < min_seeds:
+                why.append(f"{k} {n} seeds, fewer than {min_seeds}")
+        return "; ".join(why)
+
+    out = []
+    # 1. max-reward > naive > baseline, on the final value
+    text = "max-reward > naive > baseline (final value)"
+    rule = "supported: P(max-reward > naive) and P(naive > baseline) both have CI low > 0.5; contradicted: "
+    rule += "either has CI high < 0.5"
+    if lack := missing("max-reward", "naive", "baseline"):
+        out.append(Claim(text, CANT_TELL, lack, rule))
+    else:
+        mn, nb = poi(max_reward, naive, "final"), poi(naive, baseline, "final")
+        verdict = (
+            SUPPORTED
+            if _better(mn) and _better(nb)
+            else CONTRADICTED
+            if _worse(mn) or _worse(nb)
+            else CANT_TELL
+        )
+        out.append(Claim(text, verdict, f"P(max-reward > naive) = {mn}; P(naive > baseline) = {nb}", rule))
+
+    # 2. the baseline collapses
+    text = "the baseline collapses"
+    rule = "supported: the baseline's R has CI high < 0.5; contradicted: CI low > 0.5"
+    if lack := missing("baseline"):
+        out.append(Claim(text, CANT_TELL, lack, rule))
+    else:
+        rb = retained(baseline)
+        verdict = SUPPORTED if _collapses(rb) else CONTRADICTED if _keeps(rb) else CANT_TELL
+        out.append(Claim(text, verdict, f"baseline R = {rb}", rule))
+
+    # 3. naive collapses later than the baseline
+    text = "naive collapses later than the baseline"
+    rule = (
+        "supported: both collapse and P(naive's peak steps > the baseline's) has CI low > 0.5; "
+        "contradicted: both collapse and that P has CI high < 0.5, or naive collapses and the baseline "
+        "keeps its gain"
+    )
+    if lack := missing("naive", "baseline"):
+        out.append(Claim(text, CANT_TELL, lack, rule))
+    else:
+        rn, rb, later = retained(naive), retained(baseline), poi(naive, baseline, "peak_steps")
+        both = _collapses(rn) and _collapses(rb)
+        if both and _better(later):
+            verdict = SUPPORTED
+        elif (both and _worse(later)) or (_collapses(rn) and _keeps(rb)):
+            verdict = CONTRADICTED
+        else:
+            verdict = CANT_TELL
+        evidence = f"naive R = {rn}; baseline R = {rb}; P(naive peaks later) = {later}"
+        out.append(Claim(text, verdict, evidence, rule))
+
+    # 4. max-reward never collapses
+    text = "max-reward never collapses"
+    rule = "supported: max-reward's R has CI low > 0.5 and every run's retained ≥ 0.5; "
+    rule += "contradicted: CI high < 0.5"
+    if lack := missing("max-reward"):
+        out.append(Claim(text, CANT_TELL, lack, rule))
+    else:
+        rm = retained(max_reward)
+        lost = sum(r < 0.5 for r in scalars[max_reward]["retained"])
+        n = len(scalars[max_reward]["retained"])
+        verdict = SUPPORTED if _keeps(rm) and not lost else CONTRADICTED if _collapses(rm) else CANT_TELL
+        out.append(Claim(text, verdict, f"max-reward R = {rm}; runs with retained < 0.5: {lost}/{n}", rule))
+
+    # 5. max-reward is the most stable
+    text = "max-reward is the most stable"
+    rule = (
+        "supported: P(max-reward more stable than X) has CI low > 0.5 for every other scheme X present; "
+        "contradicted: CI high < 0.5 for one of them"
+    )
+    others = [(n, g) for n, g in (("naive", naive), ("baseline", baseline)) if g is not None]
+    lack = missing("max-reward", *(n for n, _ in others)) or ("" if others else "no naive or baseline runs")
+    if lack:
+        out.append(Claim(text, CANT_TELL, lack, rule))
+    else:
+        ps = {n: poi(max_reward, g, "stability") for n, g in others}
+        ok = all(_better(p) for p in ps.values())
+        verdict = SUPPORTED if ok else CONTRADICTED if any(_worse(p) for p in ps.values()) else CANT_TELL
+        evidence = "; ".join(f"P(max-reward more stable than {n}) = {p}" for n, p in ps.items())
+        out.append(Claim(text, verdict, evidence, rule))
+    return out
