@@ -544,6 +544,8 @@ def plot_gate(runs: list[Run], rows: list[dict[str, Any]], path: Path) -> Path:
     bars.legend(fontsize=8)
     styles = _styles(list(groups_of(runs)))
     by_name = {r.name: r for r in runs}
+    per_group = {g: sum(by_name[r["run"]].group == g for r in rows) for g in groups_of(runs)}
+    labelled: set[str] = set()
     for row in rows:
         run = by_name[row["run"]]
         its = [
@@ -554,11 +556,13 @@ def plot_gate(runs: list[Run], rows: list[dict[str, Any]], path: Path) -> Path:
         steps = np.concatenate([[0.0], [_steps_at(run, i) for i in its], [float(run.env_steps[-1])]])
         counts = np.concatenate([[0], np.arange(1, len(its) + 1), [len(its)]])
         st = styles[run.group]
-        cumulative.step(steps, counts, where="post", color=st["color"], ls=st["ls"], lw=1.2, label=row["run"])
+        label = None if run.group in labelled else f"{run.group}, n={per_group[run.group]} runs"
+        labelled.add(run.group)
+        cumulative.step(steps, counts, where="post", color=st["color"], ls=st["ls"], lw=1.2, label=label)
         if its:
             cumulative.plot(steps[1], 1, marker=st["marker"], color=st["color"], ms=5)
     _style(cumulative, "Cumulative rejects (a marker at each run's first)", "rejects so far (count)")
-    cumulative.legend(fontsize=7, ncol=2)
+    cumulative.legend(fontsize=8)
     fig.savefig(path, dpi=120)
     return path
 
@@ -629,7 +633,8 @@ def markdown_summary(
     for metric in metrics_of(runs):
         lines += _metric_table([r for r in rows if r["metric"] == metric], metric)
     if compared:
-        lines += _comparisons_table([c for c in compared if c["metric"] == claims_metric], claims_metric)
+        shown = [c for c in compared if c["metric"] == claims_metric]
+        lines += _comparisons_table(shown, claims_metric, list(groups_of(runs)))
     if gate is not None:
         lines += _gate_table(gate)
     return "\n".join(lines) + "\n"
@@ -654,10 +659,12 @@ def _claims_section(claims: list[stats.Claim], metric: str, runs: list[Run], min
     return out
 
 
-def _comparisons_table(rows: list[dict[str, Any]], metric: str) -> list[str]:
+def _comparisons_table(rows: list[dict[str, Any]], metric: str, order: list[str]) -> list[str]:
+    """Each pair once, the later group in ``order`` (e.g. max_reward) as X: P(Y > X) = 1 − P."""
+    rows = [c for c in rows if order.index(c["scheme_x"]) > order.index(c["scheme_y"])]
     out = [
         "",
-        f"## Probability of improvement on `{metric}` (comparisons.csv has every metric)",
+        f"## Probability of improvement on `{metric}` (comparisons.csv: both orders, every metric)",
         "",
         "| X | Y | statistic | P(X > Y) [95% CI] |",
         "|---|---|---|---:|",

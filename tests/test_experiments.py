@@ -53,11 +53,19 @@ def test_a_2x2_sweep_runs_through_the_launcher_and_reports(tmp_path, launcher):
     sweep_dir = sweep(tmp_path, launcher)
     jobs = sorted(p for p in sweep_dir.iterdir() if (p / "metrics.csv").exists())
     assert len(jobs) == 4
-    written = report_main([str(sweep_dir)])
-    for name in ("fig2.png", "fig3.png", "summary.md"):
+    written = report_main([str(sweep_dir), "--reps", "50"])
+    for name in (
+        "fig2.png",
+        "fig3.png",
+        "profiles.png",
+        "gate.png",
+        "summary.md",
+        "comparisons.csv",
+        "gate.csv",
+    ):
         assert (sweep_dir / "report" / name).stat().st_size > 0
     assert sweep_dir / "report" / "fig2.png" in written
-    rows = {(r["label"], r["metric"]): r for r in summarize(load_runs(sweep_dir))}
+    rows = {(r["label"], r["metric"]): r for r in summarize(load_runs(sweep_dir), reps=50)}
     for scheme, label in (("none", "baseline (none)"), ("max_reward", "max_reward")):
         runs = [j for j in jobs if f"selfplay={scheme}" in j.name]
         for metric in ("episode_reward_mean", "predator/hits"):
@@ -65,7 +73,8 @@ def test_a_2x2_sweep_runs_through_the_launcher_and_reports(tmp_path, launcher):
             row = rows[label, metric]
             assert row["seeds"] == 2
             assert row["final_mean"] == pytest.approx(np.mean(finals))
-            assert row["final_std"] == pytest.approx(np.std(finals))
+            assert row["final_std"] == pytest.approx(np.std(finals, ddof=1))
+            assert row["iqm_ci_low"] <= row["iqm"] <= row["iqm_ci_high"]
 
 
 @pytest.mark.slow

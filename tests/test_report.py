@@ -90,11 +90,11 @@ def expected(sweep: Path, scheme: str, metric: str, threshold: float) -> dict[st
     return {
         "seeds": len(finals),
         "final_mean": statistics.mean(finals),
-        "final_std": statistics.pstdev(finals),
+        "final_std": statistics.stdev(finals),
         "best_mean": statistics.mean(bests),
-        "best_std": statistics.pstdev(bests),
+        "best_std": statistics.stdev(bests),
         "max_drop_mean": statistics.mean(drops),
-        "max_drop_std": statistics.pstdev(drops),
+        "max_drop_std": statistics.stdev(drops),
         "reached": len(steps),
         "steps_to_threshold_mean": statistics.mean(steps) if steps else float("nan"),
         "collapsed": collapsed,
@@ -103,15 +103,17 @@ def expected(sweep: Path, scheme: str, metric: str, threshold: float) -> dict[st
 
 def test_report_files_and_numbers(sweep: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     out = tmp_path / "out"
-    written = main([str(sweep), "--out", str(out), "--threshold-hits", "1500"])
+    written = main([str(sweep), "--out", str(out), "--threshold-hits", "1500", "--reps", "50"])
 
     printed = capsys.readouterr().out.splitlines()
-    for name in ("fig2.png", "fig3.png", "summary.md", "summary.csv"):
+    for name in ("fig2.png", "fig3.png", "profiles.png", "summary.md", "summary.csv", "comparisons.csv"):
         assert (out / name).stat().st_size > 0
         assert out / name in written and str(out / name) in printed
     assert not (out / "menagerie_size.png").exists()
+    assert not (out / "gate.png").exists()  # no menagerie.jsonl in these runs: gate.csv has no rows
+    assert (out / "gate.csv").read_text().startswith("run,label,seed,policy_group,candidates,admits,rejects")
     md = (out / "summary.md").read_text()
-    for text in ("ddof=0", "0.5 (best − first value)", "threshold ≥ -700", "env: adversarial_pursuit"):
+    for text in ("ddof=1", "0.5 (best − first value)", "threshold ≥ -700", "env: adversarial_pursuit"):
         assert text in md
     with (out / "summary.csv").open(newline="") as f:
         hits_rows = [r for r in csv.DictReader(f) if r["metric"] == "predator/hits"]
@@ -120,7 +122,7 @@ def test_report_files_and_numbers(sweep: Path, tmp_path: Path, capsys: pytest.Ca
     runs = load_runs(sweep)
     assert len(runs) == 4 and [r.label for r in runs] == ["naive", "naive", "max_reward", "max_reward"]
     thresholds = default_thresholds(runs) | {"predator/hits": 1500.0}
-    rows = {(r["label"], r["metric"]): r for r in summarize(runs, thresholds)}
+    rows = {(r["label"], r["metric"]): r for r in summarize(runs, thresholds, reps=50)}
     assert len(rows) == 2 * 4
     for scheme in ("naive", "max_reward"):
         for metric, threshold in thresholds.items():
@@ -145,10 +147,10 @@ def test_menagerie_sizes_and_missing_predator_columns(tmp_path: Path) -> None:
             job = sweep / f"{scheme}_size{size}"
             write_job(job, job_config(scheme, 0, size=size, env="battle"), metric_rows(scheme, 0, False))
 
-    main([str(sweep)])
+    main([str(sweep), "--reps", "20"])
 
     assert (sweep / "report" / "menagerie_size.png").stat().st_size > 0
-    rows = summarize(load_runs(sweep))
+    rows = summarize(load_runs(sweep), reps=20)
     assert {r["metric"] for r in rows} == {"episode_reward_mean"}  # no predator columns: only the reward
     labels = [r["label"] for r in rows]
     sizes = ["naive size=1", "naive size=5", "max_reward size=1", "max_reward size=5"]
@@ -193,7 +195,7 @@ def test_crashed_incomplete_and_torn_runs_are_named_and_left_out(tmp_path: Path,
     with (torn / "metrics.csv").open("a") as f:
         f.write("21,21000,10.")  # a row cut by a kill
 
-    main([str(tmp_path)])
+    main([str(tmp_path), "--reps", "20"])
     err = capsys.readouterr().err
     assert f"warning: {crashed}: crashed at iteration 3 of 20: FloatingPointError: nan" in err
     assert f"warning: {never}: crashed before its first iteration" in err
@@ -203,7 +205,175 @@ def test_crashed_incomplete_and_torn_runs_are_named_and_left_out(tmp_path: Path,
     assert "- runs: 2 in 1 groups" in summary
     assert f"- left out: `{killed}`: killed at iteration 8 of 30" in summary
 
-    main([str(tmp_path), "--include-incomplete"])  # killed and torn runs join; crashed ones never do
+    # killed and torn runs join; crashed ones never do
+    main([str(tmp_path), "--include-incomplete", "--reps", "20"])
     assert "- runs: 4 in 1 groups" in (tmp_path / "report" / "summary.md").read_text()
     runs = {r.path.name: r for r in load_runs(tmp_path, include_incomplete=True)}
     assert len(runs["torn"].env_steps) == ITERATIONS, "a torn metrics.csv is read up to its last whole row"
+
+
+# ---------------------------------------------------------------- rliable statistics, claims, gate
+
+CLAIM_ITERATIONS = 40
+
+
+def shaped(shape: str, seed: int, i: int) -> float:
+    """Hand-made curves: "early" peaks at iteration 12 and falls far, "late" peaks at 25 and falls,
+    "rising" rises to the end; a little seeded wiggle so that seeds differ."""
+    wiggle = 5 * seed + 3 * ((i * (seed + 1)) % 3)
+    if shape == "early":
+        return -1000 + 40 * min(i, 12) - 45 * max(0, i - 12) + wiggle
+    if shape == "late":
+        return -1000 + 40 * min(i, 25) - 45 * max(0, i - 25) + wiggle
+    return -1000 + 30 * i + wiggle
+
+
+def shaped_rows(shape: str, seed: int) -> list[dict[str, object]]:
+    rows = []
+    for i in range(1, CLAIM_ITERATIONS + 1):
+        r = "" if i <= EMPTY_FIRST else shaped(shape, seed, i)
+        rows.append({"iteration": i, "env_steps": 1000 * i, "episode_reward_mean": r})
+    return rows
+
+
+def write_gate_log(job: Path, seed: int, size: int = 3) -> None:
+    """A menagerie.jsonl as SelfPlay writes it: the initial admission at iteration 0, its score at 1, then
+    per iteration an admission (with an eviction first once full) or a rejection; samples in between."""
+
+    def record(iteration: int, event: str, snapshot: int) -> str:
+        return json.dumps({"iteration": iteration, "group": "predator", "event": event, "id": snapshot})
+
+    lines, members, next_id = [record(0, "admit", 0), record(0, "sample", 0), record(1, "score", 0)], [0], 1
+    for i in range(2, CLAIM_ITERATIONS + 1):
+        if (i + seed) % 3 == 0 and i > 5:  # a reject every third iteration from iteration 6 on
+            lines.append(record(i, "reject", next_id))
+        else:
+            if len(members) == size:
+                lines.append(record(i, "evict", members.pop(0)))
+            members.append(next_id)
+            lines.append(record(i, "admit", next_id))
+        next_id += 1
+        lines.append(record(i, "sample", members[0]))
+    (job / "menagerie.jsonl").write_text("\n".join(lines) + "\n")
+
+
+def claims_sweep(root: Path, shapes: dict[str, str], seeds: int = 5) -> Path:
+    for scheme, shape in shapes.items():
+        for seed in range(seeds):
+            job = root / f"selfplay={scheme},seed={seed}"
+            write_job(job, job_config(scheme, seed), shaped_rows(shape, seed))
+            if scheme != "none":
+                write_gate_log(job, seed)
+    return root
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def verdicts(out: Path) -> dict[str, str]:
+    table = (out / "summary.md").read_text().split("## The paper's claims")[1].split("\n## ")[0]
+    cells = [line.split(" | ") for line in table.splitlines() if line.startswith("| ") and "**" in line]
+    return {c[0].lstrip("| "): c[1].strip("*") for c in cells}
+
+
+PAPER = {"none": "early", "naive": "late", "max_reward": "rising"}
+REVERSED = {"none": "rising", "naive": "late", "max_reward": "early"}
+
+
+@pytest.mark.parametrize(
+    "shapes, seeds, verdict",
+    [(PAPER, 5, "supported"), (REVERSED, 5, "contradicted"), (PAPER, 2, "can't tell at this budget")],
+)
+def test_claims_summary_and_comparisons(tmp_path: Path, shapes: dict, seeds: int, verdict: str) -> None:
+    sweep = claims_sweep(tmp_path / "sweep", shapes, seeds)
+    out = tmp_path / "out"
+    main([str(sweep), "--out", str(out), "--reps", "100"])
+
+    got = verdicts(out)
+    assert len(got) == 5 and set(got.values()) == {verdict}, got
+
+    summary = read_rows(out / "summary.csv")
+    assert {"iqm", "iqm_ci_low", "iqm_ci_high", "auc_iqm", "auc_iqm_ci_low", "auc_iqm_ci_high"} <= set(
+        summary[0]
+    )
+    for row in summary:
+        for prefix in ("", "auc_"):
+            low, point, high = (float(row[f"{prefix}iqm{s}"]) for s in ("_ci_low", "", "_ci_high"))
+            assert low <= point <= high, row
+        finals = [
+            shaped(shapes[r.scheme], r.seed, CLAIM_ITERATIONS)
+            for r in load_runs(sweep)
+            if r.group == row["label"]
+        ]
+        assert float(row["final_std"]) == pytest.approx(statistics.stdev(finals))
+
+    comparisons = read_rows(out / "comparisons.csv")
+    assert list(comparisons[0])[:7] == [
+        "scheme_x",
+        "scheme_y",
+        "metric",
+        "statistic",
+        "probability_of_improvement",
+        "ci_low",
+        "ci_high",
+    ]
+    pairs = {(c["scheme_x"], c["scheme_y"], c["statistic"]): c for c in comparisons}
+    assert len(pairs) == 3 * 2 * 5  # 3 ordered pairs both ways, 5 statistics of the claims' metric
+    for (x, y, stat), c in pairs.items():
+        p, low, high = (float(c[k]) for k in ("probability_of_improvement", "ci_low", "ci_high"))
+        assert 0 <= low <= p <= high <= 1
+        assert p + float(pairs[y, x, stat]["probability_of_improvement"]) == pytest.approx(1)
+    if seeds == 5 and shapes is PAPER:  # 5 seeds that never overlap: P = 1 with CI [1, 1]
+        assert float(pairs["max_reward", "naive", "final"]["ci_low"]) == 1.0
+
+    if seeds == 2:  # the bootstrap is seeded: a second report is the same
+        main([str(sweep), "--out", str(tmp_path / "again"), "--reps", "100"])
+        for name in ("comparisons.csv", "summary.csv"):
+            assert (tmp_path / "again" / name).read_text() == (out / name).read_text()
+
+
+def test_gate_csv_counts_match_the_menagerie_logs(tmp_path: Path) -> None:
+    sweep = claims_sweep(tmp_path / "sweep", PAPER, seeds=2)
+    out = tmp_path / "out"
+    main([str(sweep), "--out", str(out), "--reps", "20"])
+
+    gate = read_rows(out / "gate.csv")
+    assert (out / "gate.png").stat().st_size > 0
+    assert len(gate) == 2 * 2  # the self-play runs only
+    for row in gate:
+        job = sweep / f"selfplay={row['label']},seed={row['seed']}"
+        events = [json.loads(line) for line in (job / "menagerie.jsonl").read_text().splitlines()]
+        count = {e: sum(r["event"] == e for r in events) for e in ("admit", "reject", "evict")}
+        assert int(row["admits"]) == count["admit"] - 1  # the initial policy is no candidate
+        assert int(row["rejects"]) == count["reject"] > 0
+        assert int(row["evictions"]) == count["evict"]
+        assert int(row["candidates"]) == CLAIM_ITERATIONS - 1  # one per iteration from the second
+        first = next(r["iteration"] for r in events if r["event"] == "reject")
+        assert int(row["first_reject_iteration"]) == first
+        assert float(row["first_reject_env_steps"]) == 1000 * first
+
+
+def test_a_real_smoke_sweep_reports_statistics_and_gate(make_cfg, tmp_path: Path) -> None:
+    """Two real smoke runs (the baseline and max-reward) through the whole report."""
+    from marl_sp.train import train
+
+    sweep = tmp_path / "sweep"
+    for scheme in ("none", "max_reward"):
+        train(make_cfg("experiment=smoke", f"selfplay={scheme}", "torch_threads=1"), sweep / scheme)
+    out = tmp_path / "out"
+    main([str(sweep), "--out", str(out), "--reps", "20"])
+
+    for name in ("profiles.png", "gate.png", "comparisons.csv", "gate.csv", "summary.csv"):
+        assert (out / name).stat().st_size > 0
+    (row,) = read_rows(out / "gate.csv")
+    events = [
+        json.loads(line) for line in (sweep / "max_reward" / "menagerie.jsonl").read_text().splitlines()
+    ]
+    assert int(row["rejects"]) == sum(e["event"] == "reject" for e in events)
+    assert int(row["admits"]) == sum(e["event"] == "admit" and e["iteration"] > 0 for e in events)
+    assert int(row["evictions"]) == sum(e["event"] == "evict" for e in events)
+    assert set(verdicts(out).values()) == {"can't tell at this budget"}  # one seed each
+    for c in read_rows(out / "comparisons.csv"):
+        assert 0 <= float(c["ci_low"]) <= float(c["probability_of_improvement"]) <= float(c["ci_high"]) <= 1
