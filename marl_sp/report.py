@@ -468,8 +468,8 @@ def plot_menagerie_size(runs: list[Run], path: Path, metric: str = REWARD) -> Pa
             if r.label == label:
                 by_size.setdefault(r.size, []).append(float(valid(r, metric)[1][-1]))
         sizes = sorted(by_size)
-        stats = [_mean_std(by_size[s]) for s in sizes]
-        means, stds = zip(*stats, strict=True)
+        spread = [_mean_std(by_size[s]) for s in sizes]
+        means, stds = zip(*spread, strict=True)
         ax.errorbar(sizes, means, yerr=stds, capsize=4, label=label, **styles[label])
     baseline = [float(valid(r, metric)[1][-1]) for r in runs if r.scheme == "none" and has_metric(r, metric)]
     if baseline:
