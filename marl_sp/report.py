@@ -8,7 +8,7 @@ profiles of the final values over seeds), ``summary.md`` / ``summary.csv`` (fina
 collapse, and the IQM of the final value and of the area under the curve with 95% CIs, per label and
 metric), ``comparisons.csv`` (the probability of improvement of each label over each other, with its CI),
 the paper's claims with a verdict each in ``summary.md``, and the gate's activity per run in ``gate.csv``
-and ``gate.png``. The statistics and the verdict rules are in ``marl_sp.stats``.
+and ``gate.png``. The statistics and the verdict rules are in ``marl_sp.evidence``.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import numpy as np
 from matplotlib.figure import Figure  # a bare Figure renders with Agg and leaves pyplot's state alone
 from matplotlib.ticker import FuncFormatter
 
-from marl_sp import stats
+from marl_sp import evidence
 from marl_sp.envs.tasks import REWARD, Metric, known_metrics, make_task
 from marl_sp.run import Run, RunDir, assign_labels, find_runs, read_jsonl, selfplay_sizes, usable_runs
 
@@ -151,14 +151,14 @@ def summarize_metric(
     runs: list[Run],
     metric: str,
     threshold: float | None,
-    reps: int = stats.REPS,
-    seed: int = stats.SEED,
+    reps: int = evidence.REPS,
+    seed: int = evidence.SEED,
 ) -> dict[str, Any]:
     """One summary row: a metric over the seeds of one trial group."""
     series = [valid(r, metric) for r in runs]
-    scalars = [stats.run_scalars(s, v) for s, v in series]
-    final_iqm = stats.iqm([x["final"] for x in scalars], reps, seed)
-    auc_iqm = stats.iqm([x["auc"] for x in scalars], reps, seed)
+    scalars = [evidence.run_scalars(s, v) for s, v in series]
+    final_iqm = evidence.iqm([x["final"] for x in scalars], reps, seed)
+    auc_iqm = evidence.iqm([x["auc"] for x in scalars], reps, seed)
     final = _mean_std([float(v[-1]) for _, v in series])
     best = _mean_std([float(v.max()) for _, v in series])
     drop = _mean_std([max_drop(v) for _, v in series])
@@ -192,13 +192,13 @@ def summarize_metric(
 def summarize(
     runs: list[Run],
     thresholds: dict[str, float] | None = None,
-    reps: int = stats.REPS,
-    seed: int = stats.SEED,
+    reps: int = evidence.REPS,
+    seed: int = evidence.SEED,
 ) -> list[dict[str, Any]]:
     """The rows of summary.csv: per trial group and per metric of the runs' tasks that its runs have.
 
     ``thresholds`` override the tasks' defaults (``default_thresholds``) for the metrics they name;
-    ``reps`` and ``seed`` are the bootstraps' (``marl_sp.stats``).
+    ``reps`` and ``seed`` are the bootstraps' (``marl_sp.evidence``).
     """
     thresholds = default_thresholds(runs) | (thresholds or {})
     rows = []
@@ -211,13 +211,13 @@ def summarize(
 
 
 def scalars_of(runs: list[Run], metric: str) -> dict[str, dict[str, list[float]]]:
-    """Per trial group, each per-run scalar of ``marl_sp.stats.run_scalars`` as a list over its runs that
+    """Per trial group, each per-run scalar of ``marl_sp.evidence.run_scalars`` as a list over its runs that
     have the metric."""
     out: dict[str, dict[str, list[float]]] = {}
     for group, members in groups_of(runs).items():
-        per_run = [stats.run_scalars(*valid(r, metric)) for r in members if has_metric(r, metric)]
+        per_run = [evidence.run_scalars(*valid(r, metric)) for r in members if has_metric(r, metric)]
         if per_run:
-            out[group] = {k: [x[k] for x in per_run] for k in stats.SCALARS}
+            out[group] = {k: [x[k] for x in per_run] for k in evidence.SCALARS}
     return out
 
 
@@ -240,20 +240,20 @@ COMPARISON_FIELDS = [
 
 
 def comparisons(
-    runs: list[Run], claims_metric: str = REWARD, reps: int = stats.REPS, seed: int = stats.SEED
+    runs: list[Run], claims_metric: str = REWARD, reps: int = evidence.REPS, seed: int = evidence.SEED
 ) -> list[dict[str, Any]]:
     """The rows of comparisons.csv: for each metric and compared scalar, the probability of improvement
     of every group over every other (both orders: the second is 1 − the first, CI flipped)."""
     rows = []
     for metric in metrics_of(runs):
         scalars = scalars_of(runs, metric)
-        compared = stats.SCALARS if metric == claims_metric else COMPARED
+        compared = evidence.SCALARS if metric == claims_metric else COMPARED
         groups = list(scalars)
         for i, x in enumerate(groups):
             for y in groups[i + 1 :]:
                 for key in compared:
-                    p = stats.probability_of_improvement(scalars[x][key], scalars[y][key], reps, seed)
-                    for a, b, q in ((x, y, p), (y, x, stats.flipped(p))):
+                    p = evidence.probability_of_improvement(scalars[x][key], scalars[y][key], reps, seed)
+                    for a, b, q in ((x, y, p), (y, x, evidence.flipped(p))):
                         rows.append(
                             {
                                 "scheme_x": a,
@@ -281,14 +281,14 @@ def scheme_groups(runs: list[Run]) -> dict[str, str | None]:
 def paper_claims(
     runs: list[Run],
     claims_metric: str = REWARD,
-    reps: int = stats.REPS,
-    seed: int = stats.SEED,
-    min_seeds: int = stats.MIN_SEEDS,
-) -> list[stats.Claim]:
-    """The paper's claims on ``claims_metric``, a verdict each (``marl_sp.stats.claims``)."""
+    reps: int = evidence.REPS,
+    seed: int = evidence.SEED,
+    min_seeds: int = evidence.MIN_SEEDS,
+) -> list[evidence.Claim]:
+    """The paper's claims on ``claims_metric``, a verdict each (``marl_sp.evidence.claims``)."""
     scalars = scalars_of(runs, claims_metric)
     g = {s: (name if name in scalars else None) for s, name in scheme_groups(runs).items()}
-    return stats.claims(scalars, g["none"], g["naive"], g["max_reward"], reps, seed, min_seeds)
+    return evidence.claims(scalars, g["none"], g["naive"], g["max_reward"], reps, seed, min_seeds)
 
 
 # ---------------------------------------------------------------- gate activity
@@ -487,7 +487,7 @@ def plot_menagerie_size(runs: list[Run], path: Path, metric: str = REWARD) -> Pa
     return path
 
 
-def plot_profiles(runs: list[Run], path: Path, reps: int = stats.REPS, seed: int = stats.SEED) -> Path:
+def plot_profiles(runs: list[Run], path: Path, reps: int = evidence.REPS, seed: int = evidence.SEED) -> Path:
     """Performance profiles (Agarwal et al. 2021) of the final values over seeds: per group, the fraction
     of its runs whose final value exceeds tau, against tau, with a 95% stratified-bootstrap band; a panel
     per metric with a title in fig2."""
@@ -504,7 +504,7 @@ def plot_profiles(runs: list[Run], path: Path, reps: int = stats.REPS, seed: int
         low, high = float(every.min()), float(every.max())
         pad = 0.05 * (high - low) or max(1.0, 0.05 * abs(low))
         taus = np.linspace(low - pad, high + pad, 101)
-        profiles, cis = stats.performance_profile(finals, taus, reps, seed)
+        profiles, cis = evidence.performance_profile(finals, taus, reps, seed)
         for g, profile in profiles.items():
             st = styles[g]
             ax.plot(
@@ -584,7 +584,7 @@ def _pm(mean: float, std: float) -> str:
 
 
 def _ci(point: float, low: float, high: float) -> str:
-    return str(stats.Interval(point, low, high)) if not _missing(point) else "–"
+    return str(evidence.Interval(point, low, high)) if not _missing(point) else "–"
 
 
 def _distinct(runs: list[Run], key: str) -> str:
@@ -596,13 +596,13 @@ def markdown_summary(
     rows: list[dict[str, Any]],
     sweep_dir: Path,
     left_out: list[Run] | None = None,
-    claims: list[stats.Claim] | None = None,
+    claims: list[evidence.Claim] | None = None,
     compared: list[dict[str, Any]] | None = None,
     gate: list[dict[str, Any]] | None = None,
     claims_metric: str = REWARD,
-    reps: int = stats.REPS,
-    seed: int = stats.SEED,
-    min_seeds: int = stats.MIN_SEEDS,
+    reps: int = evidence.REPS,
+    seed: int = evidence.SEED,
+    min_seeds: int = evidence.MIN_SEEDS,
 ) -> str:
     """summary.md: a header, the runs left out and why, the definitions, the paper's claims with their
     verdicts, one table per metric, the comparisons of the claims' metric, and the gate's activity."""
@@ -640,7 +640,7 @@ def markdown_summary(
     return "\n".join(lines) + "\n"
 
 
-def _claims_section(claims: list[stats.Claim], metric: str, runs: list[Run], min_seeds: int) -> list[str]:
+def _claims_section(claims: list[evidence.Claim], metric: str, runs: list[Run], min_seeds: int) -> list[str]:
     used = {s: g for s, g in scheme_groups(runs).items() if g is not None}
     out = [
         "",
@@ -648,9 +648,9 @@ def _claims_section(claims: list[stats.Claim], metric: str, runs: list[Run], min
         "",
         "Groups read: " + ", ".join(f"{s} = `{g}`" for s, g in used.items()) + ". "
         "P(A > B): probability of improvement (a random run of A beats one of B; ties half) with its 95% "
-        "CI; R: IQM over seeds of the fraction of its gain a run kept at the end (smoothed curve, "
-        "`marl_sp.stats`), with its 95% CI; collapses: R's CI high < 0.5; keeps its gain: R's CI low > 0.5; "
-        f"a claim needs {min_seeds} seeds of each scheme it names.",
+        "CI; R: IQM over seeds of the fraction of its gain a run kept at the end (of its curve smoothed "
+        "over 10% of its values), with its 95% CI; collapses: R's CI high < 0.5; keeps its gain: R's CI "
+        f"low > 0.5; a claim needs {min_seeds} seeds of each scheme it names (rules: `marl_sp.evidence`).",
         "",
         "| claim | verdict | numbers | rule |",
         "|---|---|---|---|",
@@ -744,15 +744,20 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--include-incomplete", action="store_true", help="also count runs that stopped before their budget"
     )
-    p.add_argument("--reps", type=int, default=stats.REPS, help=f"bootstrap resamples (default {stats.REPS})")
     p.add_argument(
-        "--bootstrap-seed", type=int, default=stats.SEED, help=f"the bootstraps' seed (default {stats.SEED})"
+        "--reps", type=int, default=evidence.REPS, help=f"bootstrap resamples (default {evidence.REPS})"
+    )
+    p.add_argument(
+        "--bootstrap-seed",
+        type=int,
+        default=evidence.SEED,
+        help=f"the bootstraps' seed (default {evidence.SEED})",
     )
     p.add_argument(
         "--min-seeds",
         type=int,
-        default=stats.MIN_SEEDS,
-        help=f"seeds per scheme below which a claim can't be told (default {stats.MIN_SEEDS})",
+        default=evidence.MIN_SEEDS,
+        help=f"seeds per scheme below which a claim can't be told (default {evidence.MIN_SEEDS})",
     )
     p.add_argument(
         "--claims-metric",
