@@ -1,7 +1,9 @@
-# Two 3x3 conv layers over the (H, W, C) view, then one 256-unit layer.
+# RLlib's filters for small views: 5x5 convolutions with stride 2 (10x10 -> 5x5 -> 3x3), then 256 units.
+# About the MLP's cost per sample; model=cnn_padded keeps the whole 10x10 view through both layers.
 _target_: marl_sp.models.CNN
-channels: [32, 32]
-kernel: 3
+channels: [16, 32]
+kernel: 5
+stride: 2
 hidden: [256]
 activation: relu
 critic: local

@@ -43,15 +43,27 @@ class _FlattenObs(nn.Module):
 
 
 class _ConvObs(nn.Module):
-    """A small conv net over ``[..., H, W, C]`` image observations (MAgent2's layout), flattened."""
+    """A small conv net over ``[..., H, W, C]`` image observations (MAgent2's layout), flattened.
 
-    def __init__(self, obs_shape: tuple[int, ...], channels: tuple[int, ...], kernel: int, act) -> None:
+    Each layer pads by ``kernel // 2``, so a stride of 1 keeps the view's size and a stride of 2 halves it
+    (rounding up: 10x10 -> 5x5 -> 3x3).
+    """
+
+    def __init__(
+        self, obs_shape: tuple[int, ...], channels: tuple[int, ...], kernel: int, stride: int, act
+    ) -> None:
         super().__init__()
         height, width, in_channels = obs_shape
         layers: list[nn.Module] = []
         for out_channels in channels:
-            layers += [nn.Conv2d(in_channels, out_channels, kernel, padding=kernel // 2), act()]
+            layers += [nn.Conv2d(in_channels, out_channels, kernel, stride, padding=kernel // 2), act()]
             in_channels = out_channels
+            height, width = ((size + 2 * (kernel // 2) - kernel) // stride + 1 for size in (height, width))
+        if height < 1 or width < 1:
+            raise ValueError(
+                f"model: {len(channels)} conv layers of kernel {kernel} and stride {stride} shrink the "
+                f"{obs_shape[0]}x{obs_shape[1]} view to nothing; use fewer layers or a smaller stride"
+            )
         self.net = nn.Sequential(*layers, nn.Flatten(-3))
         self.out_features = in_channels * height * width
 
@@ -187,15 +199,30 @@ class MLP(ModelFactory):
 
 @dataclass
 class CNN(ModelFactory):
-    """A conv stack over the (H, W, C) view, then ``hidden`` fully connected layers."""
+    """A conv stack over the (H, W, C) view, then ``hidden`` fully connected layers.
+
+    The defaults are RLlib's filters for small views: 16 then 32 channels of 5x5 with stride 2, so a 10x10
+    view leaves 3x3x32 = 288 features, and the network costs about what the MLP does. ``stride: 1`` keeps
+    the view's size through every layer (``model=cnn_padded``: 3,200 features, ten times the cost).
+    """
 
     hidden: list[int] = field(default_factory=lambda: [256])
-    channels: list[int] = field(default_factory=lambda: [32, 32])
-    kernel: int = 3
+    channels: list[int] = field(default_factory=lambda: [16, 32])
+    kernel: int = 5
+    stride: int = 2
     activation: str = "relu"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for key in ("kernel", "stride"):
+            if not isinstance(getattr(self, key), int) or getattr(self, key) < 1:
+                raise ValueError(f"model.{key} must be a positive integer, got {getattr(self, key)!r}")
+        if not self.channels or any(int(c) < 1 for c in self.channels):
+            raise ValueError(f"model.channels must list positive channel counts, got {self.channels}")
 
     def encoder(self, obs_shape: tuple[int, ...]) -> tuple[nn.Module, int]:
         if len(obs_shape) != 3:
             raise ValueError(f"model=cnn needs (H, W, C) observations, got shape {tuple(obs_shape)}")
-        conv = _ConvObs(tuple(obs_shape), tuple(self.channels), self.kernel, _activation(self.activation))
+        act = _activation(self.activation)
+        conv = _ConvObs(tuple(obs_shape), tuple(self.channels), self.kernel, self.stride, act)
         return conv, conv.out_features
