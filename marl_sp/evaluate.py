@@ -287,7 +287,10 @@ def main(argv: list[str] | None = None) -> list[Path]:
     # A MAgent2 env plays on the native backend whatever the runs trained on: the same env step for step
     # (tests/test_envs.py), much faster, and scripted references and the GIF read its engine.
     backend = "magent" if env_cfg["name"] in MAGENT_ENVS else env_cfg.get("backend")
-    env_cfg.update(num_envs=args.worlds, seed=args.seed, return_state=False, device="cpu", backend=backend)
+    # whole, seeded episodes from a common start: the worlds in lockstep
+    env_cfg.update(
+        num_envs=args.worlds, seed=args.seed, return_state=False, device="cpu", backend=backend, stagger=False
+    )
     env = build(OmegaConf.create(env_cfg))
     task = make_task(env_cfg)
     setup = task.crossplay(env)

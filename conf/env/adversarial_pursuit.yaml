@@ -2,6 +2,7 @@
 _target_: marl_sp.envs.make_env
 name: adversarial_pursuit
 backend: magent
+stagger: true               # desynchronised worlds: every batch holds every phase of the episode
 seed: ${seed}
 device: ${device}
 return_state: false

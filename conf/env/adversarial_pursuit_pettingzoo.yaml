@@ -5,3 +5,4 @@ defaults:
   - adversarial_pursuit
   - _self_
 backend: pettingzoo
+stagger: false               # the PettingZoo backend runs its worlds in lockstep

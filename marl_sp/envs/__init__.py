@@ -26,6 +26,7 @@ def make_env(
     num_envs: int = 1,
     seed: int | None = 0,
     device: str | torch.device = "cpu",
+    stagger: bool = False,
     **env_kwargs: Any,
 ) -> EnvBase:
     """A grouped multi-agent TorchRL env of batch size ``[num_envs]``.
@@ -37,6 +38,8 @@ def make_env(
         num_envs: worlds stepped together in this process.
         seed: seed of the first world; the others follow TorchRL's seed chain.
         device: where the env's tensors live.
+        stagger: desynchronise the worlds (``MAgentEnv``; native backend only): world ``i``'s first
+            episode is shortened so the phases spread evenly over the episode length.
         env_kwargs: passed to the env (``map_size``, ``max_cycles``, ``tag_penalty``, ``return_state`` ...).
     """
     if backend not in BACKENDS:
@@ -49,5 +52,7 @@ def make_env(
                 f"Unknown env {name!r} for backend 'magent'; choices: {sorted(MAGENT_ENVS)} "
                 f"(other PettingZoo envs, e.g. {sorted(PETTINGZOO_ENVS)}, use backend='pettingzoo')"
             )
-        return MAgentEnv(name, num_envs=num_envs, seed=seed, device=device, **env_kwargs)
+        return MAgentEnv(name, num_envs=num_envs, seed=seed, device=device, stagger=stagger, **env_kwargs)
+    if stagger:
+        raise ValueError(f"env.stagger=true needs backend 'magent' (env {name!r} uses backend {backend!r})")
     return make_pettingzoo_env(name, num_envs=num_envs, seed=seed, device=device, **env_kwargs)

@@ -4,6 +4,12 @@ TorchRL's stock PettingZoo wrapper walks every agent in Python on every step (an
 each), which costs two orders of magnitude of the engine's speed. This env drives ``num_envs`` MAgent2
 worlds in one process through the engine's per-group arrays instead, with the same grouped layout and,
 for the same seed and actions, the same data as ``PettingZooWrapper(..., done_on_any=False)``.
+
+With ``stagger=True`` the worlds are desynchronised: after a reset of all worlds at once, world ``i``'s
+first episode starts at step ``i * max_cycles // num_envs`` (a shortened episode, truncated at the time
+limit like any other), so that a batch holds every phase of the episode instead of one fixed window of it.
+The root key ``episode_step`` (the observation's index within its episode) lets the statistics leave those
+shortened episodes out.
 """
 
 from __future__ import annotations
@@ -182,6 +188,7 @@ class MAgentEnv(EnvBase):
         device: str | torch.device = "cpu",
         return_state: bool = False,
         use_mask: bool | None = None,
+        stagger: bool = False,
         **env_kwargs: Any,
     ) -> None:
         if int(num_envs) < 1:
@@ -191,6 +198,7 @@ class MAgentEnv(EnvBase):
         self.name = name
         self.num_envs = num_envs
         self.return_state = return_state
+        self.stagger = bool(stagger)
         self.use_mask = (name not in IMMORTAL_ENVS) if use_mask is None else use_mask
         self.worlds = [make_magent_parallel_env(name, **env_kwargs) for _ in range(num_envs)]
         self.groups = self._read_groups(self.worlds[0])
@@ -268,6 +276,8 @@ class MAgentEnv(EnvBase):
                 dtype=torch.float32,
                 device=dev,
             )
+        if self.stagger:
+            observation["episode_step"] = Unbounded(shape=(*b, 1), dtype=torch.int64, device=dev)
         for k in _DONE_KEYS:
             done[k] = Categorical(n=2, shape=(*b, 1), dtype=torch.bool, device=dev)
         self.observation_spec = Composite(observation, shape=b, device=dev)
@@ -339,6 +349,8 @@ class MAgentEnv(EnvBase):
             }
         if self.return_state:
             buffers["state"] = np.zeros((n, *self.worlds[0].state_space.shape), dtype=np.float32)
+        if self.stagger:
+            buffers["episode_step"] = np.zeros((n, 1), dtype=np.int64)
         return buffers
 
     def _write_world(self, i: int, buffers: dict, *, step_done: bool, after_step: bool) -> None:
@@ -373,6 +385,8 @@ class MAgentEnv(EnvBase):
             world.env.clear_dead()
         if self.return_state:
             buffers["state"][i] = self._state(world, fetched)
+        if self.stagger:
+            buffers["episode_step"][i] = world.frames
 
     def _to_tensordict(self, buffers: dict, *, after_step: bool) -> TensorDictBase:
         dev = self.device
@@ -405,6 +419,8 @@ class MAgentEnv(EnvBase):
         out["truncated"] = torch.from_numpy(world_truncated)
         if self.return_state:
             out["state"] = torch.from_numpy(buffers["state"])
+        if self.stagger:
+            out["episode_step"] = torch.from_numpy(buffers["episode_step"])
         td = TensorDict(out, batch_size=self.batch_size)
         return td if dev.type == "cpu" else td.to(dev, non_blocking=True)
 
@@ -415,9 +431,16 @@ class MAgentEnv(EnvBase):
         buffers = self._empty_buffers()
         for i in which:
             self.worlds[i].reset()
+            if self.stagger and reset is None:  # a reset of all worlds: spread their phases again
+                self.worlds[i].frames = self.stagger_offset(i)
             self._acting[i] = {g.name: np.ones(g.n_agents, dtype=bool) for g in self.groups}
             self._write_world(i, buffers, step_done=False, after_step=False)
         return self._to_tensordict(buffers, after_step=False)
+
+    def stagger_offset(self, i: int) -> int:
+        """The step world ``i``'s first episode starts at after a reset of all worlds (with ``stagger``):
+        the phases spread evenly over ``max_cycles``."""
+        return i * self.max_cycles // self.num_envs
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         actions = {g.name: tensordict.get((g.name, "action")).to("cpu").numpy() for g in self.groups}
