@@ -42,6 +42,7 @@ class RunSettings:
     checkpoint_every: int = 5
     progress: bool = True
     torch_threads: int | None = None
+    metrics_smoothing_episodes: int = 100
     collector: dict | None = None
 
     def __post_init__(self) -> None:
@@ -50,6 +51,7 @@ class RunSettings:
             raise ValueError(f"seed={self.seed}: must lie in [0, {2**31 - 1}]")
         _at_least("total_env_steps", self.total_env_steps, 1)
         _at_least("checkpoint_every", self.checkpoint_every, 1)
+        _at_least("metrics_smoothing_episodes", self.metrics_smoothing_episodes, 1)
         if self.torch_threads is not None:
             _at_least("torch_threads", self.torch_threads, 1, "(or null: torch's default)")
         try:
@@ -119,6 +121,7 @@ def check_selfplay_config(sp: DictConfig) -> None:
     for part in ("gate", "sampler", "role"):
         if sp.get(part) is not None:
             check_node(sp[part], _target(sp[part]), f"selfplay.{part}.")
+    check_node(settings.reward, _target(settings.reward), "selfplay.reward.")
 
 
 # ---------------------------------------------------------------- types

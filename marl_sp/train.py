@@ -2,6 +2,8 @@
 
 One iteration: collect ``algo.frames_per_batch`` env steps from ``num_envs`` worlds with every group's
 current shared policy, record the episodes that ended, and let each training group take its PPO update.
+Episode statistics are moving means over the last ``metrics_smoothing_episodes`` episodes (RLlib's), with
+the episodes that ended in the iteration alone in ``<statistic>_iter`` columns.
 Metrics go to ``metrics.csv`` (and wandb), checkpoints to ``checkpoints/last.pt`` in the run dir.
 """
 
@@ -85,6 +87,7 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
     train_groups = resolve_train_groups(cfg, env)
     learners = {g: GroupLearner(env, g, model, algo, device=cfg.device) for g in env.group_map}
     policies = {g: learner.policy for g, learner in learners.items()}
+    task = make_task(cfg.env)
     selfplay = make_selfplay(
         cfg.selfplay,
         env,
@@ -93,12 +96,16 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
         episode_length=cfg.env.get("max_cycles"),
         run_dir=run.path,
         seed=cfg.seed,
+        smoothing_episodes=cfg.metrics_smoothing_episodes,
+        # selfplay/reward=evaluation's worlds: whole episodes from a common start
+        make_eval_env=lambda worlds: build(cfg.env, num_envs=worlds, stagger=False),
+        task=task,
     )
     check_selfplay(cfg, selfplay, train_groups)
     policy = collection_policy(policies, selfplay)
-    task = make_task(cfg.env)
     stats = EpisodeStats.for_env(env, task)
-    recent = deque(maxlen=algo.num_envs)  # episodes behind each row's means, as RLlib smooths
+    # the episodes behind each row's means: RLlib's metrics_smoothing_episodes
+    recent = deque(maxlen=cfg.metrics_smoothing_episodes)
     counters = {"iteration": 0, "env_steps": 0, "agent_steps": 0, "wall_s": 0.0}
     restore_checkpoint(run, saved, counters, learners, selfplay, recent)
     config = OmegaConf.to_container(cfg, resolve=True)  # what ran, derived values included, as plain data
@@ -140,7 +147,7 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
                 recent.extend(ended)
                 # the gate's view of the policy that collected, and which snapshot played, before a new draw
                 played = {
-                    g: {**sp.after_collection(counters["iteration"] + 1, batch), **sp.metrics()}
+                    g: {**sp.after_collection(counters["iteration"] + 1, batch, ended), **sp.metrics()}
                     for g, sp in selfplay.items()
                 }
                 learned = {g: learners[g].update(batch, generator) for g in train_groups}
@@ -155,9 +162,11 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
                 counters["env_steps"] += algo.frames_per_batch
                 counters["agent_steps"] += algo.frames_per_batch * n_agents
                 counters["wall_s"] += t2 - t0
+                smoothed = mean_records(list(recent))
                 row = {
                     **counters,
-                    **mean_records(list(recent)),
+                    **smoothed,
+                    **iteration_means(ended, smoothed),
                     **{f"{g}/{k}": v for g, group_stats in learned.items() for k, v in group_stats.items()},
                     **{f"{g}/{k}": v for g, sp_stats in played.items() for k, v in sp_stats.items()},
                     "env_steps_per_s": algo.frames_per_batch / (t2 - t0),
@@ -190,6 +199,13 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
         for logger in loggers:
             logger.close()
     return row
+
+
+def iteration_means(ended: list[dict], smoothed: dict) -> dict[str, float]:
+    """The unsmoothed means of the episodes that ended in this iteration, as ``<statistic>_iter`` (NaN
+    where none ended), beside the smoothed ones."""
+    means = mean_records(ended)
+    return {f"{k}_iter": means.get(k, math.nan) for k in smoothed if k != "episodes"}
 
 
 def restore_checkpoint(run: RunDir, saved: dict | None, counters, learners, selfplay, recent) -> None:

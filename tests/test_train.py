@@ -145,10 +145,22 @@ def test_a_run_writes_metrics_and_a_checkpoint(make_cfg, tmp_path):
         "predator/explained_variance",
         "agent_steps_per_s",
         "episodes_this_iteration",
+        "predator/sgd_steps",
+        "episode_reward_mean_iter",
+        "predator/hits_iter",
     ):
         assert key in row, key
-    # smoke: 4 worlds, 100-step episodes, 50 steps per iteration: every other row sees 4 episodes end
-    assert [int(r["episodes_this_iteration"]) for r in rows] == [0, 4, 0, 4, 0]
+    # smoke: 4 staggered worlds (first episodes start at steps 0, 25, 50, 75), 100-step episodes, 50 steps
+    # per iteration: the shortened first episodes are left out, then every row sees whole episodes end
+    ended = [int(r["episodes_this_iteration"]) for r in rows]
+    assert ended == [0, 1, 2, 2, 2]
+    assert all(n >= 1 for n in ended[1:])
+    # the smoothed means cover every episode so far (fewer than metrics_smoothing_episodes), _iter this row's
+    assert [float(r["episodes"]) for r in rows[1:]] == [1, 3, 5, 7]
+    assert float(rows[1]["predator/hits"]) == float(rows[1]["predator/hits_iter"])
+    assert rows[0]["predator/hits_iter"] == ""  # no whole episode ended in the first iteration
+    # SGD steps per group are logged (the prey field twice the agents: twice the minibatches)
+    assert float(row["prey/sgd_steps"]) == 2 * float(row["predator/sgd_steps"]) > 0
     saved = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
     assert saved["iteration"] == 5 and set(saved["learners"]) == {"predator", "prey"}
 
@@ -349,8 +361,10 @@ def test_wandb_groups_tell_env_map_algo_scheme_role_and_size_apart(make_cfg):
 
 
 def test_the_saved_config_records_the_worlds_that_ran(make_cfg, tmp_path):
-    # one iteration of 8 worlds (200 / 25), each playing one 25-step episode
-    cfg = make_cfg(*TINY, "algo.rollout_fragment=25", "env.max_cycles=25", "total_env_steps=200")
+    # one iteration of 8 worlds (200 / 25) in lockstep, each playing one 25-step episode
+    cfg = make_cfg(
+        *TINY, "algo.rollout_fragment=25", "env.max_cycles=25", "total_env_steps=200", "env.stagger=false"
+    )
     assert "num_envs" not in cfg.env  # no knob the trainer would override
     row = train(cfg, tmp_path)
     assert row["episodes"] == 8  # the last row's means are over one episode per world
