@@ -4,7 +4,9 @@ defaults:
   - gate: max_reward
   - sampler: uniform
   - role: teammates
+  - reward: smoothed          # what the gate reads: batch, smoothed (RLlib's policy_reward_mean), evaluation
 name: max_reward
 groups: [predator]
 size: 10
 reward_window: 1
+gate_every: 1               # iterations between the gate's decisions

@@ -3,7 +3,9 @@ defaults:
   - gate: fifo
   - sampler: uniform
   - role: teammates
+  - reward: smoothed          # what the gate reads: batch, smoothed (RLlib's policy_reward_mean), evaluation
 name: naive
 groups: [predator]
 size: 10
 reward_window: 1            # iterations of the candidate's own reward averaged for the gate
+gate_every: 1               # iterations between the gate's decisions

@@ -5,6 +5,7 @@
 from marl_sp.selfplay.actor import SelfPlayActor
 from marl_sp.selfplay.gates import FIFOGate, Gate, MaxRewardGate, RewardMarginGate
 from marl_sp.selfplay.menagerie import Menagerie, Snapshot
+from marl_sp.selfplay.rewards import BatchReward, EvaluationReward, GateReward, SmoothedReward
 from marl_sp.selfplay.roles import FrozenRole, Opponents, Restart, Role, Teammates
 from marl_sp.selfplay.samplers import (
     DeltaUniformSampler,
@@ -17,6 +18,10 @@ from marl_sp.selfplay.samplers import (
 from marl_sp.selfplay.selfplay import SelfPlay, SelfPlaySettings, collection_policy, make_selfplay
 
 __all__ = [
+    "BatchReward",
+    "EvaluationReward",
+    "GateReward",
+    "SmoothedReward",
     "DeltaUniformSampler",
     "FIFOGate",
     "FrozenRole",

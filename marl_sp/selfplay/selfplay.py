@@ -3,8 +3,9 @@
 Per iteration, around the usual collect-and-update step of that group:
 
 1. the batch is collected with the current policy and, per ``role``, the sampled past policy;
-2. the gate considers the policy that collected it (its parameters before the update, carrying the mean
-   episode return per agent of the agents it controlled in that batch);
+2. every ``gate_every`` iterations the gate considers the policy that collected it (its parameters before
+   the update), carrying the reward ``selfplay.reward`` reads for it (``rewards.py``: its batch, the
+   smoothed episode reward of the group, or seeded evaluation episodes);
 3. the group learns from the transitions of its current policy only;
 4. every ``resample_every`` iterations the sampler draws the past policy for the next ones.
 
@@ -33,6 +34,7 @@ from marl_sp.run import RunDir, append_jsonl
 from marl_sp.selfplay.actor import SelfPlayActor
 from marl_sp.selfplay.gates import Gate
 from marl_sp.selfplay.menagerie import Menagerie, Snapshot
+from marl_sp.selfplay.rewards import BatchReward, GateReward, RewardContext, reward_node
 from marl_sp.selfplay.roles import Role
 from marl_sp.selfplay.samplers import Sampler
 
@@ -55,6 +57,9 @@ class SelfPlay:
         directory: str | Path,
         log_path: str | Path,
         reward_window: int = 1,
+        reward: GateReward | None = None,
+        context: RewardContext | None = None,
+        gate_every: int = 1,
         seed: int = 0,
     ) -> None:
         role.check_group(group, n_agents, num_envs)
@@ -62,7 +67,10 @@ class SelfPlay:
         self.menagerie = Menagerie(size, directory)
         self.num_envs, self.n_agents, self.episode_length = num_envs, n_agents, episode_length
         self.log_path = Path(log_path)
-        self.rewards: deque[float] = deque(maxlen=reward_window)
+        self.rewards: deque[float] = deque(maxlen=reward_window)  # the batch rewards, for the log
+        self.reward = reward if reward is not None else BatchReward()
+        self.reward.bind(context or RewardContext(group, reward_window=reward_window))
+        self.gate_every = gate_every
         self.generator = torch.Generator().manual_seed(seed)
         self.sampled: Snapshot | None = None
         self.restarted_from: int | None = None  # set while the current policy is exactly a member
@@ -78,20 +86,25 @@ class SelfPlay:
         self.restarted_from = first.id
         self.resample(iteration)
 
-    def after_collection(self, iteration: int, batch: TensorDictBase) -> dict[str, float]:
-        """Gate the policy that collected ``batch``; tell the sampler how it fared."""
+    def after_collection(
+        self, iteration: int, batch: TensorDictBase, episodes: list[dict[str, float]] = ()
+    ) -> dict[str, float]:
+        """Gate the policy that collected ``batch`` (every ``gate_every`` iterations); tell the sampler how
+        it fared. ``episodes``: the episode records (``EpisodeStats``) that ended in ``batch``."""
         reward = self.own_reward(batch)
         self.rewards.append(reward)
-        smoothed = sum(self.rewards) / len(self.rewards)
+        key = f"{self.group}/reward_per_agent"
+        self.reward.observe(reward, [e[key] for e in episodes if key in e])
         if self.sampled is not None:
             self.sampler.observe(self.sampled, reward)
         if self.restarted_from is not None:  # these parameters are a member already: nothing to gate
             member = next((m for m in self.menagerie if m.id == self.restarted_from), None)
             if member is not None and math.isnan(member.reward):  # the initial policy's reward, now known
-                member.reward = smoothed
-                self._log(iteration, "score", member, smoothed)
+                member.reward = score = self.reward.score(self.actor.current)
+                self._log(iteration, "score", member, score)
             self.restarted_from = None
-        else:
+        elif iteration % self.gate_every == 0:
+            smoothed = self.reward.score(self.actor.current)
             candidate = self.menagerie.snapshot(self.actor.current, iteration, smoothed)
             for event, snapshot in self.gate.curate(self.menagerie, candidate):
                 # an eviction happens before its admission: log the members as they stood then
@@ -163,6 +176,7 @@ class SelfPlay:
             "frozen": self.actor.frozen,
             "restarted_from": self.restarted_from,
             "rewards": list(self.rewards),
+            "gate_reward": self.reward.state_dict(),
             "generator": self.generator.get_state(),
         }
 
@@ -178,6 +192,8 @@ class SelfPlay:
         self.actor.frozen = state["frozen"]
         self.restarted_from = state["restarted_from"]
         self.rewards.extend(state["rewards"])
+        # a checkpoint from before selfplay.reward: its batch rewards were the gate's
+        self.reward.load_state_dict(state.get("gate_reward", {"rewards": state["rewards"]}))
         self.generator.set_state(state["generator"])
 
     def kept_snapshots(self) -> set[int]:
@@ -195,7 +211,9 @@ class SelfPlaySettings:
     name: str = "none"
     groups: list[str] | str | None = field(default_factory=list)  # the groups that self-play
     size: int | None = None  # the menagerie's capacity
-    reward_window: int = 1  # iterations of the candidate's own reward averaged for the gate
+    reward_window: int = 1  # iterations of the candidate's own reward averaged by selfplay/reward=batch
+    gate_every: int = 1  # iterations between the gate's decisions
+    reward: dict | str | None = None  # what the gate reads as the candidate's reward (rewards.py)
     gate: dict | None = None
     sampler: dict | None = None
     role: dict | None = None
@@ -212,7 +230,8 @@ class SelfPlaySettings:
             raise ValueError(f"selfplay.groups={self.groups}: must name each group once")
         if not self.groups:
             return
-        for key in ("size", "reward_window"):
+        self.reward = reward_node(self.reward)  # a bad name fails here, naming the choices
+        for key in ("size", "reward_window", "gate_every"):
             value = getattr(self, key)
             if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
                 raise ValueError(f"selfplay.{key}={value!r}: must be an integer >= 1")
@@ -236,11 +255,16 @@ def make_selfplay(
     episode_length: int | None,
     run_dir: str | Path,
     seed: int,
+    smoothing_episodes: int = 100,
+    make_eval_env=None,
+    task=None,
 ) -> dict[str, SelfPlay]:
     """One ``SelfPlay`` per group in ``cfg.groups`` (a ``conf/selfplay/`` scheme); none for ``none``.
 
     Each wraps its group's policy (from ``policies``, which is left as it is) in a ``SelfPlayActor`` of
-    its own; ``collection_policy`` puts those actors in the policy that collects.
+    its own; ``collection_policy`` puts those actors in the policy that collects. ``smoothing_episodes``,
+    ``make_eval_env`` (worlds -> an env) and ``task`` are what ``selfplay/reward=smoothed`` and
+    ``=evaluation`` read.
     """
     from omegaconf import OmegaConf
 
@@ -260,8 +284,17 @@ def make_selfplay(
             "self-play needs the env's episode length (env.max_cycles) to measure a policy's reward"
         )
     role = build(cfg.role)
+    actors = {g: p.actor for g, p in policies.items()}
     out = {}
     for i, group in enumerate(settings.groups):
+        context = RewardContext(
+            group,
+            reward_window=settings.reward_window,
+            smoothing_episodes=smoothing_episodes,
+            policies=actors,
+            make_env=make_eval_env,
+            task=task,
+        )
         out[group] = SelfPlay(
             group,
             SelfPlayActor(group, policies[group]),
@@ -275,6 +308,9 @@ def make_selfplay(
             directory=RunDir(run_dir).menagerie(group),
             log_path=RunDir(run_dir).menagerie_log,
             reward_window=settings.reward_window,
+            reward=build(OmegaConf.create(settings.reward)),
+            context=context,
+            gate_every=settings.gate_every,
             seed=seed + 1000 * (i + 1),
         )
     return out
