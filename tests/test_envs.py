@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -239,3 +241,66 @@ def test_a_generic_task_adds_no_statistics_and_crossplays_its_two_groups():
     (result,) = cross_play(env, rows, columns, task=task, setup=setup, episodes_per_world=1, seed=0)
     assert result["episodes"] == 2
     assert result["team_return_mean"] == pytest.approx(np.mean(result["per_episode_team_return"]))
+
+
+def test_staggered_worlds_cover_every_phase_of_the_episode_in_one_batch():
+    # ppo_fast's layout: 8 worlds x 125 steps of 500-step episodes. In lockstep the batch would hold steps
+    # 0-124 only; staggered, each quarter of the episode holds a quarter of its steps (within +-10%).
+    env = make_env("adversarial_pursuit", num_envs=8, map_size=20, max_cycles=500, stagger=True)
+    assert [env.stagger_offset(i) for i in range(8)] == [0, 62, 125, 187, 250, 312, 375, 437]
+    collector = Collector(env, None, frames_per_batch=1000, total_frames=1000)
+    batch = next(iter(collector))
+    collector.shutdown()
+    phase = batch["episode_step"].flatten()  # each step's index within its episode
+    assert phase.min() >= 0 and phase.max() < 500
+    counts = torch.bincount(phase // 125, minlength=4).tolist()
+    assert all(abs(c - 250) <= 25 for c in counts), counts
+    lockstep = make_env("adversarial_pursuit", num_envs=2, map_size=20)
+    assert "episode_step" not in lockstep.observation_spec.keys()  # the default layout is unchanged
+
+
+def test_the_statistics_leave_out_the_shortened_first_episodes():
+    env = make_env("adversarial_pursuit", num_envs=4, map_size=20, max_cycles=40, stagger=True)
+    stats = EpisodeStats.for_env(env, make_task({"name": "adversarial_pursuit"}))
+    collector = Collector(env, None, frames_per_batch=4 * 30, total_frames=4 * 30 * 4)
+    per_batch = [stats.update(batch) for batch in collector]
+    collector.shutdown()
+    # worlds start at steps 0, 10, 20, 30: the three shortened episodes end in the first batch, left out;
+    # world 0's whole first episode ends at step 40, in the second
+    assert stats.shortened == 3 and len(per_batch[0]) == 0
+    # over 120 steps: world 0 ends whole episodes at 40, 80, 120; the others two each after their short one
+    assert sum(map(len, per_batch)) == 3 + 2 + 2 + 2
+
+
+def test_reward_per_agent_counts_the_current_policys_agents_and_the_snapshots_apart():
+    # one world, two predators over a 4-step episode: predator 0 always the current policy's (reward 1 a
+    # step), predator 1 the snapshot's for the first two steps and the current's for the last two (3 a step)
+    from tensordict import TensorDict
+
+    from marl_sp.envs.tasks import Task
+
+    frozen = torch.tensor([[False, True], [False, True], [False, False], [False, False]])
+    reward = torch.tensor([[1.0, 3.0]] * 4).unsqueeze(-1)
+    done = torch.tensor([False, False, False, True]).unsqueeze(-1)
+    batch = TensorDict(
+        {
+            "predator": {"frozen": frozen},
+            "next": {"done": done, "predator": {"reward": reward}},
+        },
+        batch_size=[4],
+    )
+    stats = EpisodeStats({"predator": 2}, 1, Task({"name": "x"}))
+    (record,) = stats.update(batch)
+    # current: 4 + 6 over 1.5 agents' worth of steps; snapshot: 6 over half an agent's
+    assert record["predator/reward_per_agent"] == pytest.approx(10 / 1.5)
+    assert record["predator/frozen_reward_per_agent"] == pytest.approx(6 / 0.5)
+    assert record["predator/team_return"] == pytest.approx(16.0)  # the team's return stays everyone's
+    # an episode the snapshot did not play leaves its column NaN, and the means skip it
+    (unfrozen,) = stats.update(batch.set(("predator", "frozen"), torch.zeros(4, 2, dtype=torch.bool)))
+    assert math.isnan(unfrozen["predator/frozen_reward_per_agent"])
+    assert mean_records([record, unfrozen])["predator/frozen_reward_per_agent"] == pytest.approx(12.0)
+
+
+def test_stagger_needs_the_native_backend():
+    with pytest.raises(ValueError, match="stagger=true needs backend 'magent'"):
+        make_env("simple_tag", backend="pettingzoo", stagger=True)

@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 from marl_sp.selfplay import (
+    BatchReward,
     DeltaUniformSampler,
     FIFOGate,
     LatestRatioSampler,
@@ -18,6 +19,7 @@ from marl_sp.selfplay import (
     Menagerie,
     PFSPSampler,
     RewardMarginGate,
+    SmoothedReward,
     UniformSampler,
 )
 
@@ -190,3 +192,31 @@ def test_resumed_menagerie_drops_snapshots_a_killed_run_wrote_after_its_checkpoi
     reloaded = Menagerie(4, tmp_path)
     reloaded.load_state_dict(resumed.state_dict())
     assert (reloaded.get(2).params == again.params).all()
+
+
+def test_gate_rewards_read_the_batch_the_smoothed_episodes_or_fail_naming_the_choices():
+    from marl_sp.selfplay.rewards import RewardContext, decision_flips, reward_node
+
+    batch = BatchReward()
+    batch.bind(RewardContext("predator", reward_window=2))
+    smoothed = SmoothedReward()
+    smoothed.bind(RewardContext("predator", smoothing_episodes=3))
+    net = nn.Linear(2, 2)
+    smoothed.observe(5.0, [])
+    assert smoothed.score(net) == 5.0  # no episode ended yet: the batch's
+    for batch_reward, episodes in ((1.0, [10.0, 20.0]), (2.0, []), (3.0, [30.0, 40.0, math.nan])):
+        batch.observe(batch_reward, episodes)
+        smoothed.observe(batch_reward, episodes)
+    assert batch.score(net) == 2.5  # the last reward_window batches
+    assert smoothed.score(net) == 30.0  # the last 3 episodes, as RLlib's policy_reward_mean
+    restored = SmoothedReward()
+    restored.bind(RewardContext("predator", smoothing_episodes=3))
+    restored.load_state_dict(smoothed.state_dict())
+    assert restored.score(net) == 30.0
+    assert reward_node("smoothed")["_target_"] == "marl_sp.selfplay.SmoothedReward"
+    with pytest.raises(ValueError, match=r"selfplay.reward='latest': must be one of"):
+        reward_node("latest")
+    # decision noise: the share of pairs of re-scorings whose decisions disagree
+    assert decision_flips([True, True, True]) == 0.0
+    assert decision_flips([True, False]) == 1.0
+    assert decision_flips([True, True, False, False]) == pytest.approx(4 / 6)

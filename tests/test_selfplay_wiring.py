@@ -74,6 +74,12 @@ def test_each_role_is_its_own_class_chosen_by_target(make_cfg, tmp_path, role, c
         (["+selfplay.menagerie_size=3"], r"selfplay\.menagerie_size: not a key of a self-play scheme"),
         (["selfplay.groups=[predator,predator]"], r"must name each group once"),
         (["selfplay.role.name=restart"], r"selfplay\.role\.name='restart': Teammates is role 'teammates'"),
+        (
+            ["selfplay.reward=best"],
+            r"selfplay\.reward='best': must be one of \['batch', 'evaluation', 'smoothed'\]",
+        ),
+        (["selfplay.gate_every=0"], r"selfplay\.gate_every=0: must be an integer >= 1"),
+        (["selfplay/reward=evaluation", "selfplay.reward.episodes=0"], r"selfplay\.reward\.episodes=0"),
     ],
 )
 def test_the_schemes_own_keys_are_checked_at_start_up(make_cfg, overrides, message):
@@ -81,6 +87,7 @@ def test_the_schemes_own_keys_are_checked_at_start_up(make_cfg, overrides, messa
         cfg = make_cfg(*TINY, "selfplay=naive", *overrides)
         check_config(cfg)
         build(cfg.selfplay.role)
+        build(cfg.selfplay.reward)
 
 
 @pytest.mark.parametrize(
@@ -103,3 +110,29 @@ def test_a_checkpoint_from_before_roles_were_classes_resumes_with_its_role(make_
     built = build(cfg.selfplay.role)
     assert type(built) is cls and built.resample_every == 3
     assert role == "restart" or built.frozen_share == 0.4
+
+
+def test_the_evaluation_reward_gates_every_gate_every_iterations(make_cfg, tmp_path):
+    import csv
+    import json
+
+    from marl_sp.train import train
+
+    # smoke: 5 iterations; the initial policy is scored at iteration 1, then the gate acts at 2 and 4 only
+    cfg = make_cfg(
+        *TINY,
+        "selfplay=max_reward",
+        "selfplay.reward=evaluation",
+        "selfplay.gate_every=2",
+        "selfplay.size=2",
+    )
+    train(cfg, tmp_path)
+    events = [json.loads(line) for line in (tmp_path / "menagerie.jsonl").read_text().splitlines()]
+    decisions = [e for e in events if e["event"] in ("score", "admit", "reject") and e["iteration"] > 0]
+    assert sorted({e["iteration"] for e in decisions}) == [1, 2, 4], decisions
+    # whole evaluation episodes: a number every time
+    assert all(isinstance(e["reward"], float) for e in decisions)
+    with (tmp_path / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    # the snapshot's agents are counted apart from the current policy's
+    assert "predator/frozen_reward_per_agent" in rows[-1] and "prey/frozen_reward_per_agent" not in rows[-1]
