@@ -267,6 +267,9 @@ def resumed_config(saved: dict, cfg: DictConfig, overrides: list[str]) -> DictCo
     selfplay = saved.get("selfplay") or {}
     if isinstance(selfplay.get("role"), dict):  # a checkpoint of a version before roles were classes
         saved = {**saved, "selfplay": {**selfplay, "role": upgrade_role_config(selfplay["role"])}}
+    if "metrics_smoothing_episodes" not in saved:  # a checkpoint from before it: it smoothed over its worlds
+        smoothing = (saved.get("env") or {}).get("num_envs") or RunSettings.metrics_smoothing_episodes
+        saved = {**saved, "metrics_smoothing_episodes": smoothing}
     resumed = OmegaConf.create(saved)
     for override in overrides:
         key = override.split("=", 1)[0].lstrip("+~")

@@ -12,7 +12,15 @@ from marl_sp.config import build, check_config, check_selfplay
 from marl_sp.envs import make_env
 from marl_sp.models import MLP
 from marl_sp.ppo import GroupLearner, PPOSettings
-from marl_sp.selfplay import Opponents, Restart, SelfPlayActor, Teammates, collection_policy, make_selfplay
+from marl_sp.selfplay import (
+    Opponents,
+    Restart,
+    SelfPlayActor,
+    SelfPlaySettings,
+    Teammates,
+    collection_policy,
+    make_selfplay,
+)
 
 NUM_ENVS, T = 4, 10
 
@@ -136,3 +144,22 @@ def test_the_evaluation_reward_gates_every_gate_every_iterations(make_cfg, tmp_p
         rows = list(csv.DictReader(f))
     # the snapshot's agents are counted apart from the current policy's
     assert "predator/frozen_reward_per_agent" in rows[-1] and "prey/frozen_reward_per_agent" not in rows[-1]
+
+
+def test_a_checkpoint_from_before_stagger_smoothing_and_gate_rewards_resumes_as_it_ran(make_cfg):
+    from omegaconf import OmegaConf
+
+    from marl_sp.config import resumed_config
+
+    saved = OmegaConf.to_container(make_cfg(*TINY, "selfplay=max_reward"), resolve=True)
+    for node, key in ((saved, "metrics_smoothing_episodes"), (saved["env"], "stagger")):
+        del node[key]
+    for key in ("reward", "gate_every"):
+        del saved["selfplay"][key]
+    saved["env"]["num_envs"] = 4
+    cfg = resumed_config(saved, make_cfg(*TINY), [])
+    check_config(cfg)
+    assert cfg.metrics_smoothing_episodes == 4  # it smoothed over its worlds
+    assert "stagger" not in cfg.env  # make_env's default: lockstep, as it ran
+    settings = SelfPlaySettings.from_config(OmegaConf.to_container(cfg.selfplay))
+    assert settings.reward == {"_target_": "marl_sp.selfplay.BatchReward"} and settings.gate_every == 1
