@@ -17,6 +17,7 @@ checkpoint_every: 5         # iterations between checkpoints (and one at the end
 progress: true              # the progress bar
 torch_threads: null         # torch intra-op threads (null: torch's default)
 parallel_updates: auto      # the groups' PPO updates side by side in forked processes (auto: on a CPU)
+metrics_smoothing_episodes: 100  # episode statistics: moving mean over the last N episodes (RLlib's)
 collector:
   num_workers: 1            # processes stepping the worlds (TorchRL's MultiSyncCollector when > 1)
 

@@ -43,6 +43,7 @@ class RunSettings:
     progress: bool = True
     torch_threads: int | None = None
     parallel_updates: bool | str = "auto"
+    metrics_smoothing_episodes: int = 100
     collector: dict | None = None
 
     def __post_init__(self) -> None:
@@ -51,6 +52,7 @@ class RunSettings:
             raise ValueError(f"seed={self.seed}: must lie in [0, {2**31 - 1}]")
         _at_least("total_env_steps", self.total_env_steps, 1)
         _at_least("checkpoint_every", self.checkpoint_every, 1)
+        _at_least("metrics_smoothing_episodes", self.metrics_smoothing_episodes, 1)
         if self.torch_threads is not None:
             _at_least("torch_threads", self.torch_threads, 1, "(or null: torch's default)")
         try:
@@ -124,6 +126,7 @@ def check_selfplay_config(sp: DictConfig) -> None:
     for part in ("gate", "sampler", "role"):
         if sp.get(part) is not None:
             check_node(sp[part], _target(sp[part]), f"selfplay.{part}.")
+    check_node(settings.reward, _target(settings.reward), "selfplay.reward.")
 
 
 # ---------------------------------------------------------------- types
@@ -269,6 +272,9 @@ def resumed_config(saved: dict, cfg: DictConfig, overrides: list[str]) -> DictCo
     selfplay = saved.get("selfplay") or {}
     if isinstance(selfplay.get("role"), dict):  # a checkpoint of a version before roles were classes
         saved = {**saved, "selfplay": {**selfplay, "role": upgrade_role_config(selfplay["role"])}}
+    if "metrics_smoothing_episodes" not in saved:  # a checkpoint from before it: it smoothed over its worlds
+        smoothing = (saved.get("env") or {}).get("num_envs") or RunSettings.metrics_smoothing_episodes
+        saved = {**saved, "metrics_smoothing_episodes": smoothing}
     resumed = OmegaConf.create(saved)
     for override in overrides:
         key = override.split("=", 1)[0].lstrip("+~")

@@ -30,11 +30,11 @@ def test_each_agent_gets_the_same_network_and_the_strided_cnn_is_small(model, fe
     assert critic(obs).shape == (4, 25, 1)
 
 
-def test_a_cnn_that_shrinks_the_view_to_nothing_is_refused_with_its_numbers():
-    with pytest.raises(ValueError, match="shrink the 10x10 view to nothing"):
-        CNN(channels=[8, 8, 8, 8, 8], kernel=3, stride=2).actor((10, 10, 5), 13)
+def test_bad_cnn_settings_are_refused_naming_the_value():
     with pytest.raises(ValueError, match="model.stride must be a positive integer, got 0"):
         CNN(stride=0)
+    with pytest.raises(ValueError, match="model=cnn needs \\(H, W, C\\) observations, got shape \\(18,\\)"):
+        CNN().actor((18,), 5)
 
 
 @pytest.mark.parametrize("model", ["cnn", "cnn_padded"])

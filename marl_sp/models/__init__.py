@@ -46,7 +46,7 @@ class _ConvObs(nn.Module):
     """A small conv net over ``[..., H, W, C]`` image observations (MAgent2's layout), flattened.
 
     Each layer pads by ``kernel // 2``, so a stride of 1 keeps the view's size and a stride of 2 halves it
-    (rounding up: 10x10 -> 5x5 -> 3x3).
+    (rounding up: 10x10 -> 5x5 -> 3x3; never below 1x1).
     """
 
     def __init__(
@@ -59,11 +59,6 @@ class _ConvObs(nn.Module):
             layers += [nn.Conv2d(in_channels, out_channels, kernel, stride, padding=kernel // 2), act()]
             in_channels = out_channels
             height, width = ((size + 2 * (kernel // 2) - kernel) // stride + 1 for size in (height, width))
-        if height < 1 or width < 1:
-            raise ValueError(
-                f"model: {len(channels)} conv layers of kernel {kernel} and stride {stride} shrink the "
-                f"{obs_shape[0]}x{obs_shape[1]} view to nothing; use fewer layers or a smaller stride"
-            )
         self.net = nn.Sequential(*layers, nn.Flatten(-3))
         self.out_features = in_channels * height * width
 
