@@ -6,6 +6,7 @@ STAMP := .venv/.installed-stamp
 LOCK := requirements.lock
 EXTRAS := dev,ray
 REPRO_DIR ?= outputs/cpu_repro
+DEVICE ?= cpu
 # TORCH=cpu installs torch from PyTorch's CPU wheel index (no CUDA libraries); the default is the plain
 # package index's build, which carries CUDA on Linux.
 TORCH ?= default
@@ -61,9 +62,11 @@ test-slow: install  ## the slow tests: learning runs, sweeps, kill and resume
 test-all: install  ## every test
 	$(PY) -m pytest
 
-bench: install  ## speed of the env layer and the trainer, as ratios to baselines in the same run
+bench: install  ## speed of the env layer, the learner and the trainer, as ratios to baselines in the same run (DEVICE=cuda)
 	$(PY) benchmarks/bench_env.py
-	$(PY) benchmarks/bench_train.py
+	$(PY) benchmarks/bench_learner.py --device $(DEVICE)
+	$(PY) benchmarks/bench_train.py --device $(DEVICE)
+	$(PY) benchmarks/bench_hunt.py --device $(DEVICE)
 	$(PY) benchmarks/bench_pettingzoo.py
 
 # The paper's comparison scaled to ~40 minutes on 2 cores, its report and cross-play, into docs/results.

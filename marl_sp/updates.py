@@ -51,15 +51,20 @@ def update_groups(
     children = {g: _fork_update(learners[g], batch, generators[g]) for g in groups if g != here}
     threads = torch.get_num_threads()
     torch.set_num_threads(max(1, threads - len(children)))
+    outcomes: dict[str, object] = {}
     try:
-        results = {here: learners[here].update(batch, generators[here])}
+        outcomes[here] = learners[here].update(batch, generators[here])
+    except Exception as err:  # raised below, in group order, as a sequential update would
+        outcomes[here] = err
     finally:
         torch.set_num_threads(threads)
-        outcomes = {g: _join(g, *child) for g, child in children.items()}
-    for group, outcome in outcomes.items():
-        if isinstance(outcome, BaseException):
-            raise outcome
-        state, generator_state, stats = outcome
+        outcomes.update({g: _join(g, *child) for g, child in children.items()})
+    for group in groups:  # the first group's failure, as one after another would have met it first
+        if isinstance(outcomes[group], BaseException):
+            raise outcomes[group]
+    results = {here: outcomes[here]}
+    for group in children:
+        state, generator_state, stats = outcomes[group]
         learners[group].load_state_dict(state)
         generators[group].set_state(generator_state)
         results[group] = stats

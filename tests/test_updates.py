@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 from tensordict.nn import TensorDictSequential
@@ -11,7 +13,7 @@ from torchrl.collectors import Collector
 from marl_sp.envs import make_env
 from marl_sp.models import MLP
 from marl_sp.ppo import GroupLearner, PPOSettings
-from marl_sp.updates import update_groups
+from marl_sp.updates import parallel_by_default, update_groups
 
 ALGO = dict(
     frames_per_batch=40,
@@ -122,3 +124,22 @@ def test_a_failed_update_in_the_forked_process_is_raised_here(monkeypatch):
     with pytest.raises(FloatingPointError, match="group 'predator'"):
         update_groups(learners, batch, generators, parallel=True)
     assert all(torch.equal(a, b) for a, b in zip(before, learners["predator"].parameters, strict=True))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_training_runs_on_cuda_with_the_updates_in_this_process(make_cfg, tmp_path):
+    from conftest import TINY
+
+    from marl_sp.train import train
+
+    row = train(make_cfg(*TINY, "device=cuda", "total_env_steps=400"), tmp_path)
+    assert row["env_steps"] == 400 and row["predator/sgd_steps"] > 0
+
+
+def test_parallel_updates_true_is_refused_on_cuda_and_a_bad_value_named(make_cfg):
+    from marl_sp.config import RunSettings
+
+    with pytest.raises(ValueError, match="parallel_updates='sometimes': choices are auto, true, false"):
+        RunSettings(parallel_updates="sometimes")
+    assert parallel_by_default("cpu", 2) == ((os.cpu_count() or 1) >= 2)
+    assert not parallel_by_default("cpu", 1)

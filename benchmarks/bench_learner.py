@@ -1,0 +1,274 @@
+"""Learner speed on the paper's map, as ratios to a bare-PyTorch PPO step run in the same process.
+
+    python benchmarks/bench_learner.py [--device cpu] [--seconds 2] [--out benchmarks/results/learner.json]
+
+(1) SGD samples/s at minibatch 128, 1,024 and 4,096 on one collected ``ppo_fast`` batch of map 45:
+    - ``bare``: a plain PyTorch PPO step (clipped surrogate, entropy, value loss, grad clip, fused Adam)
+      on the same tensors with the same network shapes: the reference, and the machine's limit;
+    - ``step``: one group's ``GroupLearner.sgd_step`` (TorchRL's loss, minibatches as slices);
+    - ``update``: both groups' whole update as training runs it (GAE, then one epoch over the batch),
+      one after another and side by side (``parallel_updates``).
+    Every figure is printed as a ratio to ``bare`` at its minibatch and to the best large-minibatch
+    (4,096) rate, the machine's limit.
+(2) One ``ppo_rllib`` iteration (the paper's Table 1: 4,000 env steps = 300k agent transitions, 30 epochs
+    of minibatch 128): collection and GAE measured whole, SGD on a tenth of the batch for one epoch and
+    scaled; with this code, and with the previous code's path in the same process (TorchRL's full
+    ``ClipPPOLoss.forward``, minibatches gathered by index, groups one after another).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+from common import config  # benchmarks/common.py
+from tensordict.nn import TensorDictSequential
+from torch import nn
+from torchrl.collectors import Collector
+
+from marl_sp.config import build
+from marl_sp.envs import make_env
+from marl_sp.ppo import GroupLearner
+from marl_sp.updates import update_groups
+
+SIZES = (128, 1024, 4096)
+
+
+def learners_and_collector(algo_name: str, device: str, frames: int | None = None, **algo_overrides):
+    cfg = config(
+        f"algo={algo_name}", f"device={device}", *[f"algo.{k}={v}" for k, v in algo_overrides.items()]
+    )
+    algo, model = build(cfg.algo), build(cfg.model)
+    env = make_env("adversarial_pursuit", num_envs=algo.num_envs, map_size=45, device=device)
+    learners = {g: GroupLearner(env, g, model, algo, device=device) for g in env.group_map}
+    policy = TensorDictSequential(*[learner.actor for learner in learners.values()])
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=frames or algo.frames_per_batch,
+        total_frames=-1,
+        device=device,
+        auto_register_policy_transforms=False,
+    )
+    return algo, learners, collector
+
+
+def sync(device: str) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
+def best_seconds(work, device: str, repeats: int = 3) -> float:
+    """The fewest seconds of ``repeats`` runs of ``work()``: a moment when the machine is busy elsewhere
+    slows one run, not the best."""
+    best = float("inf")
+    for _ in range(repeats):
+        sync(device)
+        start = time.perf_counter()
+        work()
+        sync(device)
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def rate(step, samples_per_call: int, seconds: float, device: str, windows: int = 5) -> float:
+    """Samples/s of ``step()``: the best of ``windows`` windows of ``seconds / windows``, after warm-up."""
+    step(), step()
+    best = 0.0
+    for _ in range(windows):
+        sync(device)
+        calls, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds / windows:
+            step()
+            calls += 1
+        sync(device)
+        best = max(best, calls * samples_per_call / (time.perf_counter() - start))
+    return best
+
+
+class BarePPO:
+    """The reference: one PPO step in plain PyTorch on plain tensors, the MLP's shapes (2x256 tanh)."""
+
+    def __init__(self, obs: torch.Tensor, n_actions: int, device: str) -> None:
+        features = obs[0].numel()
+        self.obs = obs.reshape(len(obs), features).to(device)
+        n = len(obs)
+        self.action = torch.randint(0, n_actions, (n,), device=device)
+        self.log_prob = torch.full((n,), -(torch.tensor(float(n_actions)).log().item()), device=device)
+        self.advantage, self.target = torch.randn(n, device=device), torch.randn(n, device=device)
+
+        def mlp(out: int) -> nn.Module:
+            return nn.Sequential(
+                nn.Linear(features, 256), nn.Tanh(), nn.Linear(256, 256), nn.Tanh(), nn.Linear(256, out)
+            ).to(device)
+
+        self.actor, self.critic = mlp(n_actions), mlp(1)
+        self.params = [*self.actor.parameters(), *self.critic.parameters()]
+        self.optimizer = torch.optim.Adam(self.params, lr=1e-4, fused=True)
+        self.start = 0
+
+    def step(self, size: int) -> None:
+        rows = slice(self.start, self.start + size)
+        self.start = (self.start + size) % (len(self.obs) - size)
+        obs, advantage = self.obs[rows], self.advantage[rows]
+        log_probs = self.actor(obs).log_softmax(-1)
+        ratio = (log_probs.gather(-1, self.action[rows, None]).squeeze(-1) - self.log_prob[rows]).exp()
+        surrogate = torch.minimum(ratio * advantage, ratio.clamp(0.8, 1.2) * advantage)
+        entropy = -(log_probs.exp() * log_probs).sum(-1)
+        value_loss = (self.critic(obs).squeeze(-1) - self.target[rows]).pow(2)
+        loss = -surrogate.mean() - 0.05 * entropy.mean() + value_loss.mean()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.params, 0.5)
+        self.optimizer.step()
+
+
+def bench_sgd(device: str, seconds: float) -> dict:
+    algo, learners, collector = learners_and_collector("ppo_fast", device, frames=1000)
+    batch = next(iter(collector))
+    collector.shutdown()
+    views = {}
+    for group, learner in learners.items():
+        learner.prepare(batch)
+        views[group] = learner.training_view(batch)
+    predator = learners["predator"]
+    data = views["predator"]
+    bare = BarePPO(
+        data["predator", "observation"], predator.actor.module[0].module.net[-1].out_features, device
+    )
+    out: dict = {"bare": {}, "step": {}, "update_sequential": {}, "update_parallel": {}}
+    for size in SIZES:
+        out["bare"][size] = rate(lambda s=size: bare.step(s), size, seconds, device)
+        shuffled, start = data[torch.randperm(len(data), device=data.device)], [0]
+
+        def step(size=size, shuffled=shuffled, start=start):
+            predator.sgd_step(shuffled[start[0] : start[0] + size])
+            start[0] = (start[0] + size) % (len(shuffled) - size)
+
+        out["step"][size] = rate(step, size, seconds, device)
+        for mode, parallel in (("update_sequential", False), ("update_parallel", True)):
+            if not parallel or torch.device(device).type == "cpu":  # CUDA cannot be forked
+                out[mode][size] = bench_update(learners, batch, size, parallel, device)
+    return out
+
+
+def bench_update(learners: dict, batch, size: int, parallel: bool, device: str) -> float:
+    """Samples/s of every group's whole ``update``: one epoch over the batch in minibatches of ``size``."""
+    saved = {g: (learner.algo, learner.state_dict()) for g, learner in learners.items()}
+    for learner in learners.values():
+        learner.algo = type(learner.algo)(**{**vars(learner.algo), "minibatch_size": size, "num_epochs": 1})
+    generators = {g: torch.Generator().manual_seed(0) for g in learners}
+    update_groups(learners, batch, generators, parallel=parallel)  # warm-up
+    seconds = best_seconds(lambda: update_groups(learners, batch, generators, parallel=parallel), device)
+    for g, (algo, state) in saved.items():
+        learners[g].algo = algo
+        learners[g].load_state_dict(state)
+    return sum(int(learner.train_mask(batch).sum()) for learner in learners.values()) / seconds
+
+
+def bench_ppo_rllib_iteration(device: str, fraction: int = 10) -> dict:
+    """Seconds of one ppo_rllib iteration, now and with the previous code's path, in this process."""
+    algo, learners, collector = learners_and_collector("ppo_rllib", device)
+    batches = iter(collector)
+    next(batches)  # warm-up
+    start = time.perf_counter()
+    batch = next(batches)
+    collect_s = time.perf_counter() - start
+    collector.shutdown()
+    start = time.perf_counter()
+    for learner in learners.values():
+        learner.prepare(batch)
+    prepare_s = time.perf_counter() - start
+    # one epoch on a tenth of every world's fragment stands for 1/(10 x 30) of the iteration's SGD
+    part = batch[:, : batch.shape[1] // fraction].clone()
+    scale = fraction * algo.num_epochs
+    saved = {g: (learner.algo, learner.state_dict()) for g, learner in learners.items()}
+    for learner in learners.values():
+        learner.algo = type(algo)(**{**vars(algo), "num_epochs": 1, "frames_per_batch": part.numel()})
+    out = {"collect_s": collect_s, "prepare_s": prepare_s}
+    parallel_ok = torch.device(device).type == "cpu"
+    for name, legacy, parallel in (("previous", True, False), ("now", False, parallel_ok)):
+        generators = {g: torch.Generator().manual_seed(0) for g in learners}
+        stats = {}
+
+        def work(legacy=legacy, parallel=parallel, generators=generators, stats=stats) -> None:
+            with previous_code_path(learners.values(), enabled=legacy):
+                stats.update(update_groups(learners, part, generators, parallel=parallel))
+            for g, (_, state) in saved.items():
+                learners[g].load_state_dict(state)
+
+        sgd_s = best_seconds(work, device) * scale
+        out[name] = {
+            "sgd_s": sgd_s,
+            "iteration_s": collect_s + prepare_s + sgd_s,
+            "sgd_steps": {g: int(s["sgd_steps"]) * scale for g, s in stats.items()},
+        }
+    out["speedup"] = out["previous"]["iteration_s"] / out["now"]["iteration_s"]
+    return out
+
+
+class previous_code_path:
+    """The learner as the previous release ran it: TorchRL's whole ``ClipPPOLoss.forward`` (its
+    diagnostics and explained variance included) on minibatches gathered by index every step."""
+
+    def __init__(self, learners, enabled: bool) -> None:
+        self.learners, self.enabled = list(learners), enabled
+
+    def __enter__(self):
+        if self.enabled:
+            for learner in self.learners:
+                learner.loss.forward = learner.loss.reference_forward
+                learner.loss.log_explained_variance = True
+                learner.sgd_step = _gather_by_index(learner.sgd_step)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.enabled:
+            for learner in self.learners:
+                del learner.loss.forward, learner.sgd_step
+                learner.loss.log_explained_variance = False
+
+
+def _gather_by_index(sgd_step):
+    def step(minibatch):
+        index = torch.arange(minibatch.shape[0], device=minibatch.device)
+        return sgd_step(minibatch[index])  # a fancy-index gather, as the previous code made per step
+
+    return step
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--seconds", type=float, default=2.0, help="time per SGD-rate measurement")
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/learner.json"))
+    args = parser.parse_args()
+    torch.manual_seed(0)
+    sgd = bench_sgd(args.device, args.seconds)
+    rllib = bench_ppo_rllib_iteration(args.device)
+    limit = max(rates[4096] for rates in sgd.values() if 4096 in rates)
+    results = {"device": args.device, "torch_threads": torch.get_num_threads(), "sgd": sgd, "limit": limit}
+    results["ppo_rllib"] = rllib
+    threads = torch.get_num_threads()
+    print(f"\nLearner, Adversarial Pursuit map 45, device {args.device}, {threads} torch threads")
+    print("SGD samples/s; x bare: to bare PyTorch at the same minibatch; x limit: to the best 4,096 rate\n")
+    print("| path | minibatch | samples/s | x bare | x limit |\n|---|---:|---:|---:|---:|")
+    for path, rates in sgd.items():
+        for size, value in rates.items():
+            ratio = value / sgd["bare"][size]
+            print(f"| {path} | {size:,} | {value:,.0f} | {ratio:.2f} | {value / limit:.2f} |")
+    prev, now = rllib["previous"], rllib["now"]
+    print(f"\nOne ppo_rllib iteration: collect {rllib['collect_s']:.1f} s, GAE {rllib['prepare_s']:.1f} s")
+    print("| code | SGD s | iteration s |\n|---|---:|---:|")
+    print(f"| previous | {prev['sgd_s']:,.0f} | {prev['iteration_s']:,.0f} |")
+    print(f"| now | {now['sgd_s']:,.0f} | {now['iteration_s']:,.0f} |\nspeed-up x{rllib['speedup']:.2f}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2, default=str))
+    print(f"\nwritten to {args.out}")
+
+
+if __name__ == "__main__":
+    main()
