@@ -28,8 +28,8 @@ from marl_sp.train import train
 STUDY = {
     "default": [],
     "width 128": ["model.hidden=[128,128]"],
-    "epochs 8": ["algo.num_epochs=8"],
-    "minibatch 1024": ["algo.minibatch_size=1024"],
+    "epochs 2": ["algo.num_epochs=2"],
+    "minibatch 2048": ["algo.minibatch_size=2048"],
     "lr 3e-4": ["algo.lr=3e-4"],
     "cnn": ["model=cnn"],
 }

@@ -5,6 +5,8 @@
 (1) SGD samples/s at minibatch 128, 1,024 and 4,096 on one collected ``ppo_fast`` batch of map 45:
     - ``bare``: a plain PyTorch PPO step (clipped surrogate, entropy, value loss, grad clip, fused Adam)
       on the same tensors with the same network shapes: the reference, and the machine's limit;
+    - ``bare_side_by_side``: bare steps of both groups at once, a single-threaded process each: the
+      limit for the groups updating side by side;
     - ``step``: one group's ``GroupLearner.sgd_step`` (TorchRL's loss, minibatches as slices);
     - ``update``: both groups' whole update as training runs it (GAE, then one epoch over the batch),
       one after another and side by side (``parallel_updates``).
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import time
 from pathlib import Path
 
@@ -126,6 +129,35 @@ class BarePPO:
         self.optimizer.step()
 
 
+def bare_side_by_side(steppers: list[BarePPO], size: int, seconds: float) -> float:
+    """Samples/s of bare PPO steps for every group at once, one forked single-threaded process each
+    (this process steps the first): the limit for groups updating side by side at this minibatch."""
+    context = multiprocessing.get_context("fork")
+    queue = context.SimpleQueue()
+
+    def count(stepper: BarePPO) -> int:
+        torch.set_num_threads(1)
+        stepper.step(size)  # warm-up
+        calls, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            stepper.step(size)
+            calls += 1
+        return calls
+
+    children = [context.Process(target=lambda s=s: queue.put(count(s))) for s in steppers[1:]]
+    threads = torch.get_num_threads()
+    for child in children:
+        child.start()
+    try:
+        calls = count(steppers[0])
+    finally:
+        torch.set_num_threads(threads)
+    calls += sum(queue.get() for _ in children)
+    for child in children:
+        child.join()
+    return calls * size / seconds
+
+
 def bench_sgd(device: str, seconds: float) -> dict:
     algo, learners, collector = learners_and_collector("ppo_fast", device, frames=1000)
     batch = next(iter(collector))
@@ -136,12 +168,16 @@ def bench_sgd(device: str, seconds: float) -> dict:
         views[group] = learner.training_view(batch)
     predator = learners["predator"]
     data = views["predator"]
-    bare = BarePPO(
-        data["predator", "observation"], predator.actor.module[0].module.net[-1].out_features, device
-    )
-    out: dict = {"bare": {}, "step": {}, "update_sequential": {}, "update_parallel": {}}
+    bares = [
+        BarePPO(views[g][g, "observation"], learner.actor.module[0].module.net[-1].out_features, device)
+        for g, learner in learners.items()
+    ]
+    bare = bares[0]
+    out: dict = {k: {} for k in ("bare", "bare_side_by_side", "step", "update_sequential", "update_parallel")}
     for size in SIZES:
         out["bare"][size] = rate(lambda s=size: bare.step(s), size, seconds, device)
+        if torch.device(device).type == "cpu":
+            out["bare_side_by_side"][size] = bare_side_by_side(bares, size, seconds)
         shuffled, start = data[torch.randperm(len(data), device=data.device)], [0]
 
         def step(size=size, shuffled=shuffled, start=start):

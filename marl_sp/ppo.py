@@ -112,8 +112,9 @@ class RLlibClipPPOLoss(ClipPPOLoss):
     ``forward`` computes TorchRL's clipped surrogate, entropy bonus and critic loss with TorchRL's own
     pieces (its current-policy log-probability, entropy, value loss and masked reduction) but none of the
     diagnostics its ``ClipPPOLoss.forward`` adds each step (ESS, ratio max and mean, approximate KL). At
-    the paper's minibatch of 128 those extras cost about a third of an SGD step; ``reference_forward``
-    is TorchRL's forward plus the KL term, and a test holds the two equal.
+    the paper's minibatch of 128 the step is short enough for them to show (benchmarks/bench_learner.py
+    times both); ``reference_forward`` is TorchRL's forward plus the KL term, and a test holds the two
+    equal.
     """
 
     def __init__(self, *args, kl_coeff: float = 0.2, kl_target: float = 0.01, **kwargs) -> None:

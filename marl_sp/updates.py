@@ -17,7 +17,6 @@ from __future__ import annotations
 import io
 import json
 import multiprocessing
-import os
 import traceback
 from collections.abc import Mapping
 
@@ -31,8 +30,9 @@ ERRORS = {e.__name__: e for e in (FloatingPointError, ValueError, RuntimeError, 
 
 
 def parallel_by_default(device: str, groups: int) -> bool:
-    """``parallel_updates=auto``: side by side on a CPU with a core for each group."""
-    return torch.device(device).type == "cpu" and groups > 1 and (os.cpu_count() or 1) >= 2
+    """``parallel_updates=auto``: side by side on a CPU, when torch may use more than one thread (a run
+    given ``torch_threads=1``, e.g. one of several jobs sharing the machine, keeps to its one core)."""
+    return torch.device(device).type == "cpu" and groups > 1 and torch.get_num_threads() >= 2
 
 
 def update_groups(

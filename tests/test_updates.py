@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-
 import pytest
 import torch
 from tensordict.nn import TensorDictSequential
@@ -141,5 +139,12 @@ def test_parallel_updates_true_is_refused_on_cuda_and_a_bad_value_named(make_cfg
 
     with pytest.raises(ValueError, match="parallel_updates='sometimes': choices are auto, true, false"):
         RunSettings(parallel_updates="sometimes")
-    assert parallel_by_default("cpu", 2) == ((os.cpu_count() or 1) >= 2)
-    assert not parallel_by_default("cpu", 1)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert parallel_by_default("cpu", 2) and not parallel_by_default("cpu", 1)
+        assert not parallel_by_default("cuda", 2)
+        torch.set_num_threads(1)
+        assert not parallel_by_default("cpu", 2), "torch_threads=1 keeps a run to its one core"
+    finally:
+        torch.set_num_threads(threads)
