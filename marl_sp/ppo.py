@@ -47,6 +47,9 @@ class PPOSettings:
     normalize_advantage: bool = True  # standardise advantages once per group batch (RLlib does)
     kl_coeff: float = 0.0  # RLlib's KL penalty on top of clipping; 0 disables it
     kl_target: float = 0.01
+    # An episode cut by the time limit: "bootstrap" its last value from the critic (correct for a limit
+    # the agents don't observe), or treat it as "terminal" as RLlib of the paper's era did (last_r = 0).
+    time_limit: str = "bootstrap"
 
     def __post_init__(self) -> None:
         for key in ("frames_per_batch", "rollout_fragment", "num_epochs", "minibatch_size"):
@@ -65,6 +68,8 @@ class PPOSettings:
             raise ValueError(f"algo.lmbda and algo.gamma must lie in [0, 1], got {self.lmbda}, {self.gamma}")
         if self.kl_coeff < 0 or self.entropy_coeff < 0:
             raise ValueError("algo.kl_coeff and algo.entropy_coeff must be >= 0")
+        if self.time_limit not in ("bootstrap", "terminal"):
+            raise ValueError(f"Unknown algo.time_limit {self.time_limit!r}; choices: bootstrap, terminal")
         if self.loss_critic_type not in ("l2", "l1", "smooth_l1"):
             raise ValueError(
                 f"Unknown algo.loss_critic_type {self.loss_critic_type!r}; choices: l2, l1, smooth_l1"
@@ -287,7 +292,8 @@ class GroupLearner:
         keys = dict(
             reward=(group, "reward"),
             done=(group, "done"),
-            terminated=(group, "terminated"),
+            # "terminal": every end of an episode, time limit included, stops the return there
+            terminated=(group, "terminated" if algo.time_limit == "bootstrap" else "done"),
             value=(group, "state_value"),
             advantage=(group, "advantage"),
             value_target=(group, "value_target"),

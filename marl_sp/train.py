@@ -321,6 +321,12 @@ def main(cfg: DictConfig) -> None:
     handlers = {s: signal.getsignal(s) for s in stop_signals()}
     try:
         row = train(cfg, run_dir, resume_overrides=overrides)
+    except BudgetMet as met:
+        if cfg.resume:  # asked to train on: say why there is nothing to do
+            raise
+        # the same job again into its own run dir (a sweep run once more after a kill): already done
+        print(f"complete, skipped: {met}", file=sys.stderr)
+        return
     except RunStopped as stopped:
         print(f"\n{stopped}\nresume: python -m marl_sp.train resume={run_dir}", file=sys.stderr)
         handler = handlers.get(getattr(signal, stopped.signal_name, None))

@@ -361,3 +361,15 @@ def test_submitit_preemption_checkpoints_at_the_boundary_then_requeues(tmp_path)
     stopped_at = load_checkpoint(run_dir / "checkpoints" / "last.pt")["iteration"]
     assert stopped_at >= 2 and iterations(run_dir) == list(range(1, stopped_at + 1))
     assert json.loads((run_dir / "run.json").read_text())["signal"] == "SIGUSR2"
+
+
+@pytest.mark.slow
+def test_the_same_job_run_again_into_its_complete_run_dir_is_skipped_not_failed(tmp_path):
+    # what `make reproduce` does after a kill: every job again, into its own run dir
+    run_dir = tmp_path / "run"
+    for _ in range(2):
+        proc = start_run(run_dir, "total_env_steps=400")
+        _, stderr = proc.communicate(timeout=300)
+        assert proc.returncode == 0, stderr[-3000:]
+    assert "complete, skipped: total_env_steps=400" in stderr
+    assert iterations(run_dir) == [1, 2], "nothing trained twice"

@@ -26,11 +26,12 @@ ALGO = dict(
 )
 
 
-def pursuit_learners(seed: int = 0):
+def pursuit_learners(seed: int = 0, **env_and_algo):
     """Learners of both groups on map 20 (2 worlds x 20 steps) and one batch they collected."""
     torch.manual_seed(seed)
-    env = make_env("adversarial_pursuit", num_envs=2, seed=seed, map_size=20)
-    algo = PPOSettings(**ALGO)
+    algo_keys = {k: env_and_algo.pop(k) for k in list(env_and_algo) if k in PPOSettings.__dataclass_fields__}
+    env = make_env("adversarial_pursuit", num_envs=2, seed=seed, map_size=20, **env_and_algo)
+    algo = PPOSettings(**{**ALGO, **algo_keys})
     learners = {g: GroupLearner(env, g, MLP(hidden=[32, 32]), algo) for g in env.group_map}
     policy = TensorDictSequential(*[learner.actor for learner in learners.values()])
     collector = Collector(
@@ -148,3 +149,20 @@ def test_parallel_updates_true_is_refused_on_cuda_and_a_bad_value_named(make_cfg
         assert not parallel_by_default("cpu", 2), "torch_threads=1 keeps a run to its one core"
     finally:
         torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("time_limit", ["bootstrap", "terminal"])
+def test_the_time_limit_is_bootstrapped_or_terminal_as_asked(time_limit):
+    learners, batch = pursuit_learners(max_cycles=8, time_limit=time_limit)
+    learner = learners["predator"]
+    learner.prepare(batch)
+    cut = batch["next", "predator", "truncated"].squeeze(-1) & ~batch[
+        "next", "predator", "terminated"
+    ].squeeze(-1)
+    assert cut.any(), "the batch holds episodes cut by the time limit"
+    reward = batch["next", "predator", "reward"][cut]
+    target = batch["predator", "value_target"][cut]
+    if time_limit == "terminal":  # RLlib of the paper's era: the return ends at the limit
+        torch.testing.assert_close(target, reward)
+    else:  # the critic's value of the state the limit cut is added, discounted
+        assert (target - reward).abs().min() > 1e-6

@@ -18,3 +18,4 @@ normalize_advantage: false  # raw GAE advantages: standardised ones let the pena
                             # outweigh the entropy bonus, and the predators stop attacking (measured)
 kl_coeff: 0.0
 kl_target: 0.01
+time_limit: bootstrap       # or terminal: an episode cut by the time limit ends its return there

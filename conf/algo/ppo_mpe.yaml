@@ -18,3 +18,4 @@ max_grad_norm: 0.5
 normalize_advantage: true
 kl_coeff: 0.0
 kl_target: 0.01
+time_limit: bootstrap       # or terminal: an episode cut by the time limit ends its return there

@@ -17,3 +17,5 @@ max_grad_norm: null         # grad_clip: None
 normalize_advantage: true   # standardised once per policy batch
 kl_coeff: 0.2               # adaptive KL penalty on top of clipping
 kl_target: 0.01
+time_limit: bootstrap       # the critic values the state the time limit cut; RLlib of the paper's era
+                            # treated the limit as terminal (algo.time_limit=terminal)
