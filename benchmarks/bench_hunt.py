@@ -22,7 +22,7 @@ from pathlib import Path
 
 from common import config  # benchmarks/common.py
 
-from marl_sp.train import train
+from marl_sp.train import BudgetMet, train
 
 #: The knobs of ppo_fast compared in docs/speed.md, each as the overrides that change it.
 STUDY = {
@@ -64,18 +64,21 @@ def time_to_hunt(curve, target: float, wall_budget: float) -> dict:
     }
 
 
-def run(overrides: list[str], seed: int, env_steps: int, window: int, target: float, budget: float) -> dict:
+def run(
+    overrides: list[str], seed: int, env_steps: int, window: int, target: float, budget: float, keep=None
+):
+    """One training run's time to hunt; in ``keep`` (a run dir) it resumes a killed run and reuses a
+    complete one."""
     cfg = config(
-        *overrides,
-        f"seed={seed}",
-        f"total_env_steps={env_steps}",
-        "progress=false",
-        f"checkpoint_every={10**6}",
-        "logger=csv",
+        *overrides, f"seed={seed}", f"total_env_steps={env_steps}", "progress=false", "checkpoint_every=5"
     )
-    with tempfile.TemporaryDirectory() as run_dir:
-        train(cfg, run_dir)
-        with (Path(run_dir) / "metrics.csv").open() as f:
+    with tempfile.TemporaryDirectory() as scratch:
+        run_dir = Path(keep or scratch)
+        try:
+            train(cfg, run_dir)
+        except BudgetMet:  # done before: its metrics are all there
+            pass
+        with (run_dir / "metrics.csv").open() as f:
             rows = list(csv.DictReader(f))
     curve = hunt_curve(rows, window=window)
     return {**time_to_hunt(curve, target, budget), "curve": curve}
@@ -119,6 +122,7 @@ def main() -> None:
     parser.add_argument("--target", type=float, default=1000.0, help="hits per episode")
     parser.add_argument("--wall-budget", type=float, default=120.0, help="seconds of collect + update")
     parser.add_argument("--window", type=int, default=4, help="iterations the hits are averaged over")
+    parser.add_argument("--runs-dir", type=Path, default=None, help="keep the runs here (resumable)")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/hunt.json"))
     args = parser.parse_args()
     configs = {k: v for k, v in STUDY.items() if args.only is None or k in args.only} if args.study else {}
@@ -127,9 +131,22 @@ def main() -> None:
         configs[name] = [o for o in overrides.split(",") if o]
     configs = configs or {"default": []}
     results = []
+    common = [f"device={args.device}"]
+    if args.threads:  # e.g. two runs side by side, one core each: their updates in turn
+        common += [f"torch_threads={args.threads}", "parallel_updates=false"]
     for name, overrides in configs.items():
+        keep = args.runs_dir / name.replace(" ", "_") if args.runs_dir else None
         runs = [
-            run(overrides, s, args.env_steps, args.window, args.target, args.wall_budget) for s in args.seeds
+            run(
+                [*common, *overrides],
+                s,
+                args.env_steps,
+                args.window,
+                args.target,
+                args.wall_budget,
+                keep and keep / f"s{s}",
+            )
+            for s in args.seeds
         ]
         results.append({**summarise(name, runs), "overrides": overrides, "runs": runs})
         print(f"{name}: {json.dumps({k: v for k, v in results[-1].items() if k != 'runs'})}", flush=True)
