@@ -5,15 +5,46 @@ from __future__ import annotations
 import functools
 from collections.abc import Iterator
 
+import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import Unbounded
+from torchrl.envs import Transform, TransformedEnv
+from torchrl.weight_update import SharedMemWeightSyncScheme
+
+from marl_sp.selfplay.actor import WORLD_KEY
 
 
-def _make_worker_env(env_cfg: dict, **kwargs):
+class WorldIndex(Transform):
+    """Each world's index among all the worlds of a batch, under ``WORLD_KEY``: a worker stepping worlds
+    ``first, first + 1, ...`` tells the policy which they are (a ``SelfPlayActor`` plays their rows of the
+    frozen mask)."""
+
+    def __init__(self, first: int) -> None:
+        super().__init__(in_keys=[], out_keys=[WORLD_KEY])
+        self.first = first
+
+    def _index(self, td: TensorDictBase) -> torch.Tensor:
+        return torch.arange(self.first, self.first + td.batch_size[0], device=td.device)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return next_tensordict.set(WORLD_KEY, self._index(next_tensordict))
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset.set(WORLD_KEY, self._index(tensordict_reset))
+
+    def transform_observation_spec(self, observation_spec):
+        observation_spec[WORLD_KEY] = Unbounded(
+            shape=observation_spec.shape, dtype=torch.long, device=observation_spec.device
+        )
+        return observation_spec
+
+
+def _make_worker_env(env_cfg: dict, *, first_world: int, **kwargs):
     from marl_sp.config import build
 
-    return build(OmegaConf.create(env_cfg), **kwargs)
+    return TransformedEnv(build(OmegaConf.create(env_cfg), **kwargs), WorldIndex(first_world))
 
 
 class BatchCollector:
@@ -21,7 +52,9 @@ class BatchCollector:
 
     One worker steps all the worlds in this process (TorchRL's ``Collector``); with more, each of
     ``MultiSyncCollector``'s processes steps ``num_envs / num_workers`` worlds of its own, and the batches
-    are stitched back to ``[num_envs, T]``, worlds in worker order.
+    are stitched back to ``[num_envs, T]``, worlds in worker order. A worker's worlds carry their index in
+    that order (``WorldIndex``), so that a self-playing actor plays their own rows of its frozen mask; its
+    mask and snapshot are buffers and parameters of the policy, which ``update_policy_weights_`` sends.
     """
 
     def __init__(
@@ -55,19 +88,26 @@ class BatchCollector:
                 functools.partial(
                     _make_worker_env,
                     plain,
+                    first_world=per_worker * i,
                     num_envs=per_worker,
                     seed=env_seed + 104729 * i,
                     return_state="state" in env.observation_spec.keys(),
                 )
                 for i in range(num_workers)
             ]
-            self.collector = MultiSyncCollector(makers, policy, device=device, **common)
+            # atomic: each worker keeps its own copy of the weights, replaced whole by update_policy_weights_
+            # (a new frozen mask and its snapshot arrive together, never half-way through a batch)
+            schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
+            self.collector = MultiSyncCollector(
+                makers, policy, device=device, weight_sync_schemes=schemes, **common
+            )
         self.num_workers = num_workers
 
     def __iter__(self) -> Iterator[TensorDictBase]:
         for batch in self.collector:
             if self.num_workers > 1:
-                batch = batch.exclude("collector").reshape(-1, batch.shape[-1])
+                batch = batch.exclude("collector", WORLD_KEY, ("next", WORLD_KEY))
+                batch = batch.reshape(-1, batch.shape[-1])
             yield batch
 
     def update_policy_weights_(self) -> None:

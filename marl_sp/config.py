@@ -277,19 +277,11 @@ def resumed_config(saved: dict, cfg: DictConfig, overrides: list[str]) -> DictCo
 
 
 def check_selfplay(cfg: DictConfig, selfplay: dict, train_groups: list[str]) -> None:
-    """Self-play needs learning groups, and frozen snapshots need the worlds in this process."""
+    """Self-play needs learning groups."""
     idle = [g for g in selfplay if g not in train_groups]
     if idle:
         raise ValueError(
             f"selfplay.groups {idle} do not learn (train_groups: {train_groups}): nothing to self-play"
-        )
-    workers = cfg.collector.num_workers
-    freezing = [sp.role for sp in selfplay.values() if sp.role.freezes_agents]
-    if workers != 1 and freezing:
-        raise ValueError(
-            f"collector.num_workers={workers} works with selfplay=none or a role that freezes no agents "
-            f"(selfplay/role=restart) only, not selfplay/role={freezing[0].name}: frozen snapshots choose "
-            "their agents in the main process"
         )
 
 

@@ -134,7 +134,5 @@ def test_two_collector_workers_train_like_one(make_cfg, tmp_path):
     rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
     assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
     assert row["env_steps"] == 600 and row["predator/sgd_steps"] > 0
-    with pytest.raises(ValueError, match="num_workers"):
-        train(make_cfg(*TINY, "collector.num_workers=2", "selfplay=naive"), tmp_path / "sp")
     with pytest.raises(ValueError, match="must divide"):
         train(make_cfg(*TINY, "collector.num_workers=3"), tmp_path / "odd")

@@ -53,17 +53,12 @@ def test_collection_policy_refuses_a_selfplay_built_over_other_policies(make_cfg
 
 
 @pytest.mark.parametrize(
-    "role, cls, workers_allowed",
-    [("teammates", Teammates, False), ("opponents", Opponents, False), ("restart", Restart, True)],
+    "role, cls", [("teammates", Teammates), ("opponents", Opponents), ("restart", Restart)]
 )
-def test_each_role_is_its_own_class_chosen_by_target(make_cfg, tmp_path, role, cls, workers_allowed):
+def test_each_role_is_its_own_class_chosen_by_target(make_cfg, tmp_path, role, cls):
     cfg, *_, selfplay = build_selfplay(make_cfg, tmp_path, f"selfplay/role={role}", "collector.num_workers=2")
     assert type(build(cfg.selfplay.role)) is cls and type(selfplay["predator"].role) is cls
-    if workers_allowed:
-        check_selfplay(cfg, selfplay, ["predator", "prey"])
-    else:
-        with pytest.raises(ValueError, match=rf"num_workers=2 .* not selfplay/role={role}"):
-            check_selfplay(cfg, selfplay, ["predator", "prey"])
+    check_selfplay(cfg, selfplay, ["predator", "prey"])  # every role works with collector workers
 
 
 @pytest.mark.parametrize(

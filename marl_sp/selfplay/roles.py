@@ -6,14 +6,14 @@
 - ``Restart``: the current policy's parameters are replaced by it, and training continues from there.
 
 ``SelfPlay`` calls ``check_group`` once per group at start-up, ``draw`` whenever the sampler draws a
-snapshot, and ``resume`` when a checkpoint brings a draw back; ``freezes_agents`` tells whether the role
-needs the worlds in the main process (where the frozen agents are chosen).
+snapshot, and ``resume`` when a checkpoint brings a draw back. The frozen agents are drawn here, in the
+main process, for every world of a batch; the ``SelfPlayActor`` takes them to the collector workers.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -30,8 +30,6 @@ class Role:
 
     name: str = ""
     resample_every: int = 1
-    #: Whether some agents act with a frozen snapshot (chosen in the main process: one collector worker).
-    freezes_agents: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
         own = type(self).__dataclass_fields__["name"].default
@@ -126,7 +124,6 @@ class Restart(Role):
 
     name: str = "restart"
     resample_every: int = 5
-    freezes_agents: ClassVar[bool] = False
 
     def __post_init__(self) -> None:
         super().__post_init__()

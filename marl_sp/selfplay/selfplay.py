@@ -262,15 +262,16 @@ def make_selfplay(
     role = build(cfg.role)
     out = {}
     for i, group in enumerate(settings.groups):
+        n_agents = len(env.group_map[group])
         out[group] = SelfPlay(
             group,
-            SelfPlayActor(group, policies[group]),
+            SelfPlayActor(group, policies[group], num_envs=num_envs, n_agents=n_agents),
             size=settings.size,
             gate=build(cfg.gate),
             sampler=build(cfg.sampler),
             role=role,
             num_envs=num_envs,
-            n_agents=len(env.group_map[group]),
+            n_agents=n_agents,
             episode_length=episode_length,
             directory=RunDir(run_dir).menagerie(group),
             log_path=RunDir(run_dir).menagerie_log,
