@@ -8,13 +8,14 @@
     the minibatches and scaled to all of them;
 (3) SGD samples/s at minibatch 128, 1,024 and 4,096 (why ppo_fast uses large minibatches);
 (4) collection with a frozen self-play snapshot playing half the predators, against ``selfplay=none``,
-    in the same process.
+    in the same process, batches interleaved.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -128,15 +129,18 @@ def bench_minibatch_sizes(device: str, sizes=(128, 1024, 4096), seconds: float =
 
 
 def bench_selfplay_collection(device: str, seconds: float) -> dict:
+    """Collection with and without a frozen snapshot, their batches interleaved (one of each per round,
+    medians over the rounds), so that a shared machine's load falls on both alike."""
     env, algo, learners, _ = learners_and_batch("ppo_fast", device, frames=1000)
-    rates = {}
-    selfplay_actor = SelfPlayActor("predator", learners["predator"].policy)
-    frozen = torch.zeros(env.batch_size[0], 25, dtype=torch.bool)
+    num_envs = env.batch_size[0]
+    selfplay_actor = SelfPlayActor("predator", learners["predator"].policy, num_envs=num_envs, n_agents=25)
+    frozen = torch.zeros(num_envs, 25, dtype=torch.bool)
     frozen[:, ::2] = True  # half the predators of every world play the frozen snapshot
+    selfplay_actor.frozen = frozen
+    collectors, batches = {}, {}
     for name, predator in (("none", learners["predator"].actor), ("frozen_snapshot", selfplay_actor)):
-        selfplay_actor.frozen = frozen
         policy = TensorDictSequential(predator, learners["prey"].actor)
-        collector = Collector(
+        collectors[name] = Collector(
             env,
             policy,
             frames_per_batch=1000,
@@ -144,14 +148,20 @@ def bench_selfplay_collection(device: str, seconds: float) -> dict:
             device=device,
             auto_register_policy_transforms=False,
         )
-        batches = iter(collector)
-        next(batches)
-        frames, t0 = 0, time.perf_counter()
-        while time.perf_counter() - t0 < seconds:
-            frames += next(batches).numel()
-        rates[name] = frames / (time.perf_counter() - t0)
+        batches[name] = iter(collectors[name])
+        next(batches[name])  # warm-up
+    times: dict[str, list[float]] = {name: [] for name in batches}
+    start = time.perf_counter()
+    while time.perf_counter() - start < 2 * seconds or len(times["none"]) < 3:
+        for name, it in batches.items():
+            t0 = time.perf_counter()
+            frames = next(it).numel()
+            times[name].append(time.perf_counter() - t0)
+    for collector in collectors.values():
         collector.shutdown()
+    rates = {name: frames / statistics.median(t) for name, t in times.items()}
     rates["slowdown"] = 1 - rates["frozen_snapshot"] / rates["none"]
+    rates["rounds"] = len(times["none"])
     return rates
 
 

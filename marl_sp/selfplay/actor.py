@@ -120,22 +120,22 @@ class SelfPlayActor(TensorDictModuleBase):
             return td
         current_net, frozen_net = self.current_policy.network, self.frozen_policy.network
         if split.mode == "frozen":  # every agent of these worlds plays the snapshot
-            with torch.no_grad():
-                td = frozen_net(td)
+            td = frozen_net(td)  # its parameters need no gradient: nothing is recorded
         else:
-            # the raw modules on plain tensors: one gather of the inputs into [mine, theirs], two views
-            inputs = [td.get(key) for key in current_net.in_keys]
-            flat = [x.reshape(-1, *x.shape[len(agents) :]) for x in inputs]
-            gathered = [x.index_select(0, split.agents) for x in flat]
-            n_mine = split.n_mine
-            own = current_net.module(*[x[:n_mine] for x in gathered])
-            with torch.no_grad():
-                their = frozen_net.module(*[x[n_mine:] for x in gathered])
+            # the raw modules on plain tensors: one gather of each input (as rows) into [mine, theirs]
+            mine, theirs = [], []
+            for key in current_net.in_keys:
+                x = td.get(key)
+                event = x.shape[len(agents) :]
+                rows = x.reshape(agents.numel(), -1).index_select(0, split.agents)
+                mine.append(rows[: split.n_mine].view(-1, *event))
+                theirs.append(rows[split.n_mine :].view(-1, *event))
+            own, their = current_net.module(*mine), frozen_net.module(*theirs)
             own = own if isinstance(own, tuple) else (own,)
             their = their if isinstance(their, tuple) else (their,)
             for key, mine_value, their_value in zip(current_net.out_keys, own, their, strict=True):
                 value = torch.cat([mine_value, their_value]).index_select(0, split.order)
-                td.set(key, value.reshape(*agents, *value.shape[1:]))
+                td.set(key, value.view(*agents, *value.shape[1:]))
         td = self.current_policy.sampling(td)  # sample actions and their log-probabilities
         td.set((g, "frozen"), split.flag.clone())
         return td
