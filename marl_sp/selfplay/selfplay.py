@@ -287,6 +287,7 @@ def make_selfplay(
     actors = {g: p.actor for g, p in policies.items()}
     out = {}
     for i, group in enumerate(settings.groups):
+        n_agents = len(env.group_map[group])
         context = RewardContext(
             group,
             reward_window=settings.reward_window,
@@ -297,13 +298,13 @@ def make_selfplay(
         )
         out[group] = SelfPlay(
             group,
-            SelfPlayActor(group, policies[group]),
+            SelfPlayActor(group, policies[group], num_envs=num_envs, n_agents=n_agents),
             size=settings.size,
             gate=build(cfg.gate),
             sampler=build(cfg.sampler),
             role=role,
             num_envs=num_envs,
-            n_agents=len(env.group_map[group]),
+            n_agents=n_agents,
             episode_length=episode_length,
             directory=RunDir(run_dir).menagerie(group),
             log_path=RunDir(run_dir).menagerie_log,
