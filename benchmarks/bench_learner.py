@@ -13,8 +13,8 @@
     Every figure is printed as a ratio to ``bare`` at its minibatch and to the best large-minibatch
     (4,096) rate, the machine's limit.
 (2) One ``ppo_rllib`` iteration (the paper's Table 1: 4,000 env steps = 300k agent transitions, 30 epochs
-    of minibatch 128): collection and GAE measured whole, SGD on a tenth of the batch for one epoch and
-    scaled; with this code, and with the previous code's path in the same process (TorchRL's full
+    of minibatch 128): collection measured whole, the update from its 1- and 2-epoch times (+28 epochs);
+    with this code, and with the previous code's path in the same process (TorchRL's full
     ``ClipPPOLoss.forward``, minibatches gathered by index, groups one after another).
 """
 
@@ -205,7 +205,7 @@ def bench_update(learners: dict, batch, size: int, parallel: bool, device: str) 
     return sum(int(learner.train_mask(batch).sum()) for learner in learners.values()) / seconds
 
 
-def bench_ppo_rllib_iteration(device: str, fraction: int = 10) -> dict:
+def bench_ppo_rllib_iteration(device: str) -> dict:
     """Seconds of one ppo_rllib iteration, now and with the previous code's path, in this process."""
     algo, learners, collector = learners_and_collector("ppo_rllib", device)
     batches = iter(collector)
@@ -218,30 +218,34 @@ def bench_ppo_rllib_iteration(device: str, fraction: int = 10) -> dict:
     for learner in learners.values():
         learner.prepare(batch)
     prepare_s = time.perf_counter() - start
-    # one epoch on a tenth of every world's fragment stands for 1/(10 x 30) of the iteration's SGD
-    part = batch[:, : batch.shape[1] // fraction].clone()
-    scale = fraction * algo.num_epochs
+    # an update of 1 epoch and one of 2: their difference is an epoch, the rest the update's fixed cost
     saved = {g: (learner.algo, learner.state_dict()) for g, learner in learners.items()}
-    for learner in learners.values():
-        learner.algo = type(algo)(**{**vars(algo), "num_epochs": 1, "frames_per_batch": part.numel()})
     out = {"collect_s": collect_s, "prepare_s": prepare_s}
     parallel_ok = torch.device(device).type == "cpu"
     for name, legacy, parallel in (("previous", True, False), ("now", False, parallel_ok)):
-        generators = {g: torch.Generator().manual_seed(0) for g in learners}
-        stats = {}
+        seconds, stats = {}, {}
+        for epochs in (1, 2):
+            for learner in learners.values():
+                learner.algo = type(algo)(**{**vars(algo), "num_epochs": epochs})
+            generators = {g: torch.Generator().manual_seed(0) for g in learners}
 
-        def work(legacy=legacy, parallel=parallel, generators=generators, stats=stats) -> None:
-            with previous_code_path(learners.values(), enabled=legacy):
-                stats.update(update_groups(learners, part, generators, parallel=parallel))
-            for g, (_, state) in saved.items():
-                learners[g].load_state_dict(state)
+            def work(legacy=legacy, parallel=parallel, generators=generators, stats=stats) -> None:
+                with previous_code_path(learners.values(), enabled=legacy):
+                    stats.update(update_groups(learners, batch, generators, parallel=parallel))
+                for g, (_, state) in saved.items():
+                    learners[g].load_state_dict(state)
 
-        sgd_s = best_seconds(work, device) * scale
+            seconds[epochs] = best_seconds(work, device, repeats=2)
+        epoch_s = seconds[2] - seconds[1]
+        update_s = seconds[1] + (algo.num_epochs - 1) * epoch_s
         out[name] = {
-            "sgd_s": sgd_s,
-            "iteration_s": collect_s + prepare_s + sgd_s,
-            "sgd_steps": {g: int(s["sgd_steps"]) * scale for g, s in stats.items()},
+            "epoch_s": epoch_s,
+            "update_s": update_s,
+            "iteration_s": collect_s + update_s,
+            "sgd_steps": {g: int(s["sgd_steps"]) // 2 * algo.num_epochs for g, s in stats.items()},
         }
+    for g, (a, _) in saved.items():
+        learners[g].algo = a
     out["speedup"] = out["previous"]["iteration_s"] / out["now"]["iteration_s"]
     return out
 
@@ -298,9 +302,10 @@ def main() -> None:
             print(f"| {path} | {size:,} | {value:,.0f} | {ratio:.2f} | {value / limit:.2f} |")
     prev, now = rllib["previous"], rllib["now"]
     print(f"\nOne ppo_rllib iteration: collect {rllib['collect_s']:.1f} s, GAE {rllib['prepare_s']:.1f} s")
-    print("| code | SGD s | iteration s |\n|---|---:|---:|")
-    print(f"| previous | {prev['sgd_s']:,.0f} | {prev['iteration_s']:,.0f} |")
-    print(f"| now | {now['sgd_s']:,.0f} | {now['iteration_s']:,.0f} |\nspeed-up x{rllib['speedup']:.2f}")
+    print("| code | s per epoch | update s (30 epochs) | iteration s |\n|---|---:|---:|---:|")
+    for name, r in (("previous", prev), ("now", now)):
+        print(f"| {name} | {r['epoch_s']:,.1f} | {r['update_s']:,.0f} | {r['iteration_s']:,.0f} |")
+    print(f"speed-up x{rllib['speedup']:.2f}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2, default=str))
     print(f"\nwritten to {args.out}")

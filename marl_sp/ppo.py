@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -170,8 +171,10 @@ class RLlibClipPPOLoss(ClipPPOLoss):
         return self._add_kl(out, old, captured["dist"], tensordict)
 
     def _add_kl(self, out: TensorDictBase, old, new, tensordict: TensorDictBase) -> TensorDictBase:
-        # Both squashed Gaussians share the same bijection, under which the KL is that of the base normals.
-        kl = kl_divergence(old, new).unsqueeze(-1)
+        if isinstance(old, Categorical):  # RLlib's sum p0 (log p0 - log p1), without torch's masking
+            kl = (old.probs * (old.logits - new.logits)).sum(-1, keepdim=True)
+        else:  # both squashed Gaussians share the same bijection: the KL is that of the base normals
+            kl = kl_divergence(old, new).unsqueeze(-1)
         mean_kl = self._reduce_loss(kl, tensordict, reduction="mean")
         out.set("kl", mean_kl.detach())
         if self.penalise_kl:
@@ -218,7 +221,9 @@ def make_policy(env, group: str, model: ModelFactory) -> GroupPolicy:
     if isinstance(spec, CategoricalSpec):
         net = model.actor(obs_shape, spec.space.n)
         params = {"logits": (group, "logits")}
-        distribution, kwargs = Categorical, {}
+        # no argument validation: it checks every logit and reads the result back at each of the
+        # update's thousands of constructions; non-finite logits are caught by the update's own checks
+        distribution, kwargs = Categorical, {"validate_args": False}
     elif isinstance(spec, Bounded) and spec.domain == "continuous" and len(event) == 1:
         net = nn.Sequential(model.actor(obs_shape, event[0]), AddStateIndependentNormalScale(event))
         params = {"loc": (group, "loc"), "scale": (group, "scale")}
@@ -361,14 +366,20 @@ class GroupLearner:
                 data.set("state", batch.get("state").reshape(-1, *batch.get("state").shape[2:]))
             return data
         flat = group.reshape(-1)
-        flat = flat[flat.get("train_mask")]
+        # only the rows learned from are kept, so the loss needs no mask (one masked mean less per term)
+        flat = flat[flat.get("train_mask")].exclude("train_mask")
         return TensorDict({self.group: flat}, batch_size=flat.shape)
 
     # ------------------------------------------------------------------ update
     #: The loss module's outputs averaged into the iteration's stats (those it produces).
     LOGGED = ("loss_objective", "loss_critic", "loss_entropy", "loss_kl", "entropy", "clip_fraction", "kl")
 
-    def update(self, batch: TensorDictBase, generator: torch.Generator | None = None) -> dict[str, float]:
+    def update(
+        self,
+        batch: TensorDictBase,
+        generator: torch.Generator | None = None,
+        between_steps: Callable[[], None] | None = None,
+    ) -> dict[str, float]:
         """Several epochs of minibatch SGD on the prepared batch; the iteration's mean losses and stats.
 
         Nothing is read back to the host inside the loop (on a GPU each read is a sync): every step's
@@ -391,6 +402,8 @@ class GroupLearner:
                 shuffled = data[order]  # one gather per epoch; its minibatches are then slices (views)
                 for start in range(0, rows, size):
                     out = self.sgd_step(shuffled[start : start + size])
+                    if between_steps is not None:
+                        between_steps()
                     steps.append(out.select(*self.LOGGED, "loss", strict=False))
         except (RuntimeError, ValueError) as err:  # torch's distributions refuse non-finite parameters
             failure = err

@@ -6,6 +6,7 @@ import pytest
 import torch
 from tensordict.nn import TensorDictSequential
 from test_pettingzoo import continuous_batch
+from torch.distributions import Categorical, kl_divergence
 from torchrl.collectors import Collector
 
 from marl_sp.envs import make_env
@@ -75,6 +76,19 @@ def test_the_lean_loss_equals_torchrls_clipped_ppo_loss_with_the_kl_term():
     learner.prepare(batch)
     perturb(learner)
     assert_loss_equals_torchrl(learner, learner.training_view(batch)[:64])
+
+
+def test_the_kl_term_is_torchs_categorical_kl_from_the_stored_logits():
+    learners, batch = pursuit_learners()
+    learner = learners["predator"]
+    learner.prepare(batch)
+    perturb(learner)
+    minibatch = learner.training_view(batch)[:64]
+    with torch.no_grad():
+        new = learner.policy.network(minibatch.clone())["predator", "logits"]
+        expected = kl_divergence(Categorical(logits=minibatch["predator", "logits"]), Categorical(logits=new))
+        assert expected.mean() > 1e-3
+        torch.testing.assert_close(learner.loss(minibatch)["kl"], expected.mean())
 
 
 def test_the_lean_loss_equals_torchrls_for_a_tanh_normal_policy():
