@@ -1,8 +1,9 @@
-# RLlib's filters for small views: 5x5 convolutions with stride 2 (10x10 -> 5x5 -> 3x3), then 256 units.
+# Strided convolutions in the spirit of RLlib's filters for small views: 16 then 32 channels of 3x3 with
+# stride 2 (10x10 -> 5x5 -> 3x3: 288 features), then 256 units. (RLlib's own 5x5 kernels: model.kernel=5.)
 # About the MLP's cost per sample; model=cnn_padded keeps the whole 10x10 view through both layers.
 _target_: marl_sp.models.CNN
 channels: [16, 32]
-kernel: 5
+kernel: 3
 stride: 2
 hidden: [256]
 activation: relu

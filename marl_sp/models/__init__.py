@@ -196,14 +196,15 @@ class MLP(ModelFactory):
 class CNN(ModelFactory):
     """A conv stack over the (H, W, C) view, then ``hidden`` fully connected layers.
 
-    The defaults are RLlib's filters for small views: 16 then 32 channels of 5x5 with stride 2, so a 10x10
-    view leaves 3x3x32 = 288 features, and the network costs about what the MLP does. ``stride: 1`` keeps
-    the view's size through every layer (``model=cnn_padded``: 3,200 features, ten times the cost).
+    The defaults are strided in the spirit of RLlib's filters for small views: 16 then 32 channels with
+    stride 2, so a 10x10 view leaves 3x3x32 = 288 features; 3x3 kernels rather than RLlib's 5x5, which
+    cost half as much again on a CPU (measured). ``stride: 1`` keeps the view's size through every layer
+    (``model=cnn_padded``: 3,200 features, about ten times the cost).
     """
 
     hidden: list[int] = field(default_factory=lambda: [256])
     channels: list[int] = field(default_factory=lambda: [16, 32])
-    kernel: int = 5
+    kernel: int = 3
     stride: int = 2
     activation: str = "relu"
 
