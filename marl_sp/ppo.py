@@ -35,7 +35,7 @@ class PPOSettings:
     frames_per_batch: int = 1000  # env steps per iteration, all worlds together (RLlib's train_batch_size)
     rollout_fragment: int = 125  # steps per world per iteration; frames_per_batch / rollout_fragment worlds
     num_epochs: int = 4
-    minibatch_size: int = 4096  # agent transitions per SGD step
+    minibatch_size: int = 2048  # agent transitions per SGD step
     lr: float = 1e-3
     gamma: float = 0.99
     lmbda: float = 0.95

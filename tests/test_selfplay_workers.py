@@ -60,6 +60,7 @@ def test_workers_play_the_main_process_mask_with_the_snapshots_weights(make_cfg)
         collector.shutdown()
 
 
+@pytest.mark.slow  # three trainings with worker processes: about 40 s each
 @pytest.mark.parametrize("role", ["teammates", "opponents", "restart"])
 def test_every_role_trains_with_two_collector_workers(make_cfg, tmp_path, monkeypatch, role):
     flags = []  # each iteration's (predator, "frozen") flag, as the learner sees it
@@ -71,7 +72,14 @@ def test_every_role_trains_with_two_collector_workers(make_cfg, tmp_path, monkey
         return update(self, batch, *args, **kwargs)
 
     monkeypatch.setattr(GroupLearner, "update", recording_update)
-    overrides = [*TINY, "selfplay=naive", f"selfplay/role={role}", "collector.num_workers=2"]
+    # the recording sees the predators' update in this process: no forked update for them
+    overrides = [
+        *TINY,
+        "selfplay=naive",
+        f"selfplay/role={role}",
+        "collector.num_workers=2",
+        "parallel_updates=false",
+    ]
     row = train(make_cfg(*overrides, "total_env_steps=600", "selfplay.role.resample_every=2"), tmp_path)
     rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
     assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
