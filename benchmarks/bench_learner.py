@@ -27,36 +27,12 @@ import time
 from pathlib import Path
 
 import torch
-from common import config  # benchmarks/common.py
-from tensordict.nn import TensorDictSequential
+from common import pursuit_learners  # benchmarks/common.py
 from torch import nn
-from torchrl.collectors import Collector
 
-from marl_sp.config import build
-from marl_sp.envs import make_env
-from marl_sp.ppo import GroupLearner
 from marl_sp.updates import update_groups
 
 SIZES = (128, 1024, 4096)
-
-
-def learners_and_collector(algo_name: str, device: str, frames: int | None = None, **algo_overrides):
-    cfg = config(
-        f"algo={algo_name}", f"device={device}", *[f"algo.{k}={v}" for k, v in algo_overrides.items()]
-    )
-    algo, model = build(cfg.algo), build(cfg.model)
-    env = make_env("adversarial_pursuit", num_envs=algo.num_envs, map_size=45, device=device)
-    learners = {g: GroupLearner(env, g, model, algo, device=device) for g in env.group_map}
-    policy = TensorDictSequential(*[learner.actor for learner in learners.values()])
-    collector = Collector(
-        env,
-        policy,
-        frames_per_batch=frames or algo.frames_per_batch,
-        total_frames=-1,
-        device=device,
-        auto_register_policy_transforms=False,
-    )
-    return algo, learners, collector
 
 
 def sync(device: str) -> None:
@@ -159,7 +135,7 @@ def bare_side_by_side(steppers: list[BarePPO], size: int, seconds: float) -> flo
 
 
 def bench_sgd(device: str, seconds: float) -> dict:
-    algo, learners, collector = learners_and_collector("ppo_fast", device, frames=1000)
+    _, algo, learners, collector = pursuit_learners("ppo_fast", device, frames=1000)
     batch = next(iter(collector))
     collector.shutdown()
     views = {}
@@ -207,7 +183,7 @@ def bench_update(learners: dict, batch, size: int, parallel: bool, device: str) 
 
 def bench_ppo_rllib_iteration(device: str) -> dict:
     """Seconds of one ppo_rllib iteration, now and with the previous code's path, in this process."""
-    algo, learners, collector = learners_and_collector("ppo_rllib", device)
+    _, algo, learners, collector = pursuit_learners("ppo_rllib", device)
     batches = iter(collector)
     next(batches)  # warm-up
     start = time.perf_counter()

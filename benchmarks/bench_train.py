@@ -19,13 +19,10 @@ import time
 from pathlib import Path
 
 import torch
-from common import config  # benchmarks/common.py
+from common import config, pursuit_learners  # benchmarks/common.py
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 
-from marl_sp.config import build
-from marl_sp.envs import make_env
-from marl_sp.ppo import GroupLearner
 from marl_sp.selfplay import SelfPlayActor
 from marl_sp.train import train
 
@@ -58,28 +55,10 @@ def bench_ppo_fast(device: str, iterations: int, model: str = "mlp") -> dict:
     }
 
 
-def learners_and_batch(algo_name: str, device: str, frames: int | None = None):
-    cfg = config(f"algo={algo_name}", f"device={device}")
-    algo = build(cfg.algo)
-    model = build(cfg.model)
-    env = make_env("adversarial_pursuit", num_envs=algo.num_envs, map_size=45, device=device)
-    learners = {g: GroupLearner(env, g, model, algo, device=device) for g in env.group_map}
-    policy = TensorDictSequential(*[lr.actor for lr in learners.values()])
-    collector = Collector(
-        env,
-        policy,
-        frames_per_batch=frames or algo.frames_per_batch,
-        total_frames=-1,
-        device=device,
-        auto_register_policy_transforms=False,
-    )
-    return env, algo, learners, collector
-
-
 def bench_selfplay_collection(device: str, seconds: float) -> dict:
     """Collection with and without a frozen snapshot, their batches interleaved (one of each per round,
     medians over the rounds), so that a shared machine's load falls on both alike."""
-    env, algo, learners, _ = learners_and_batch("ppo_fast", device, frames=1000)
+    env, algo, learners, _ = pursuit_learners("ppo_fast", device, frames=1000)
     num_envs = env.batch_size[0]
     selfplay_actor = SelfPlayActor("predator", learners["predator"].policy, num_envs=num_envs, n_agents=25)
     frozen = torch.zeros(num_envs, 25, dtype=torch.bool)

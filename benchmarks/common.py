@@ -1,19 +1,43 @@
-"""What the benchmarks share: a timing loop, the project's composed config, a PettingZoo API baseline."""
+"""What the benchmarks share: the project's composed config, map 45's learners, a timing loop, a PettingZoo
+API baseline."""
 
 from __future__ import annotations
 
 import time
 
 from hydra import compose, initialize_config_dir
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
 
 from marl_sp import CONF_DIR
-from marl_sp.envs import make_parallel_env
+from marl_sp.config import build
+from marl_sp.envs import make_env, make_parallel_env
+from marl_sp.ppo import GroupLearner
 
 
 def config(*overrides: str):
     """The project's Hydra config with ``overrides``, as ``python -m marl_sp.train`` composes it."""
     with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         return compose(config_name="config", overrides=list(overrides))
+
+
+def pursuit_learners(algo_name: str, device: str, frames: int | None = None):
+    """Map 45 with ``algo_name``'s worlds, both groups' learners (the default model) and a collector of
+    ``frames`` env steps per batch (the preset's by default): ``env, algo, learners, collector``."""
+    cfg = config(f"algo={algo_name}", f"device={device}")
+    algo, model = build(cfg.algo), build(cfg.model)
+    env = make_env("adversarial_pursuit", num_envs=algo.num_envs, map_size=45, device=device)
+    learners = {g: GroupLearner(env, g, model, algo, device=device) for g in env.group_map}
+    policy = TensorDictSequential(*[learner.actor for learner in learners.values()])
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=frames or algo.frames_per_batch,
+        total_frames=-1,
+        device=device,
+        auto_register_policy_transforms=False,
+    )
+    return env, algo, learners, collector
 
 
 def timed(step_fn, seconds: float, steps_per_call: int) -> float:
