@@ -7,6 +7,7 @@ advantages standardised once per group batch, and one Adam optimizer.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 from collections.abc import Callable
@@ -397,14 +398,15 @@ class GroupLearner:
         steps: list[TensorDictBase] = []
         failure: Exception | None = None
         try:
-            for _ in range(self.algo.num_epochs):
-                order = torch.randperm(rows, generator=generator, device="cpu").to(data.device)
-                shuffled = data[order]  # one gather per epoch; its minibatches are then slices (views)
-                for start in range(0, rows, size):
-                    out = self.sgd_step(shuffled[start : start + size])
-                    if between_steps is not None:
-                        between_steps()
-                    steps.append(out.select(*self.LOGGED, "loss", strict=False))
+            with self._own_random_stream(generator):
+                for _ in range(self.algo.num_epochs):
+                    order = torch.randperm(rows, generator=generator, device="cpu").to(data.device)
+                    shuffled = data[order]  # one gather per epoch; its minibatches are then slices (views)
+                    for start in range(0, rows, size):
+                        out = self.sgd_step(shuffled[start : start + size])
+                        if between_steps is not None:
+                            between_steps()
+                        steps.append(out.select(*self.LOGGED, "loss", strict=False))
         except (RuntimeError, ValueError) as err:  # torch's distributions refuse non-finite parameters
             failure = err
         steps_per_epoch = max(1, math.ceil(rows / size))
@@ -444,6 +446,25 @@ class GroupLearner:
             stats["kl_coeff"] = float(self.loss.kl_coeff)
         stats["sgd_steps"] = float(len(steps))
         return stats
+
+    def _own_random_stream(self, generator: torch.Generator | None):
+        """What the update draws from torch's global generator (a ``TanhNormal``'s sampled entropy) comes
+        from a stream seeded by the group's own ``generator``, and the global one is left as it was: so an
+        update draws the same whether it runs here or in a forked process, and a forked process, whose
+        global generator would start from the same state every iteration, doesn't repeat its noise."""
+        if generator is None:
+            return contextlib.nullcontext()
+        seed = int(torch.randint(0, 2**62, (1,), generator=generator))
+        device = next(iter(self.parameters)).device
+        stream = torch.random.fork_rng(devices=[device] if device.type == "cuda" else [])
+
+        @contextlib.contextmanager
+        def seeded():
+            with stream:
+                torch.manual_seed(seed)
+                yield
+
+        return seeded()
 
     def sgd_step(self, minibatch: TensorDictBase) -> TensorDictBase:
         """One gradient step on a minibatch; the loss module's outputs, with their sum as ``loss``.

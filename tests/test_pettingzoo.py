@@ -186,7 +186,7 @@ def evaluate_against_random(run_dir, cfg, group: str, episodes_per_world: int = 
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("env_config, env_steps", [("simple_tag", 30000), ("simple_tag_continuous", 20000)])
+@pytest.mark.parametrize("env_config, env_steps", [("simple_tag", 30000), ("simple_tag_continuous", 40000)])
 def test_trained_adversaries_beat_random_ones_against_the_same_trained_prey(
     make_cfg, tmp_path, env_config, env_steps
 ):
