@@ -447,24 +447,20 @@ class GroupLearner:
         stats["sgd_steps"] = float(len(steps))
         return stats
 
+    @contextlib.contextmanager
     def _own_random_stream(self, generator: torch.Generator | None):
         """What the update draws from torch's global generator (a ``TanhNormal``'s sampled entropy) comes
         from a stream seeded by the group's own ``generator``, and the global one is left as it was: so an
         update draws the same whether it runs here or in a forked process, and a forked process, whose
         global generator would start from the same state every iteration, doesn't repeat its noise."""
         if generator is None:
-            return contextlib.nullcontext()
+            yield
+            return
         seed = int(torch.randint(0, 2**62, (1,), generator=generator))
-        device = next(iter(self.parameters)).device
-        stream = torch.random.fork_rng(devices=[device] if device.type == "cuda" else [])
-
-        @contextlib.contextmanager
-        def seeded():
-            with stream:
-                torch.manual_seed(seed)
-                yield
-
-        return seeded()
+        device = self.parameters[0].device
+        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+            torch.manual_seed(seed)
+            yield
 
     def sgd_step(self, minibatch: TensorDictBase) -> TensorDictBase:
         """One gradient step on a minibatch; the loss module's outputs, with their sum as ``loss``.
