@@ -167,17 +167,44 @@ def bench_sgd(device: str, seconds: float) -> dict:
     return out
 
 
-def bench_update(learners: dict, batch, size: int, parallel: bool, device: str) -> float:
-    """Samples/s of every group's whole ``update``: one epoch over the batch in minibatches of ``size``."""
+def time_updates(
+    learners: dict,
+    batch,
+    device: str,
+    *,
+    parallel: bool,
+    legacy: bool = False,
+    repeats: int = 3,
+    warm_up: bool = True,
+    **algo_changes,
+) -> tuple[float, dict]:
+    """The best seconds of every group's ``update`` on ``batch`` with ``algo_changes`` (through the previous
+    code's path with ``legacy``), the learners put back as they were after each run; and the stats."""
     saved = {g: (learner.algo, learner.state_dict()) for g, learner in learners.items()}
     for learner in learners.values():
-        learner.algo = type(learner.algo)(**{**vars(learner.algo), "minibatch_size": size, "num_epochs": 1})
-    generators = {g: torch.Generator().manual_seed(0) for g in learners}
-    update_groups(learners, batch, generators, parallel=parallel)  # warm-up
-    seconds = best_seconds(lambda: update_groups(learners, batch, generators, parallel=parallel), device)
-    for g, (algo, state) in saved.items():
-        learners[g].algo = algo
-        learners[g].load_state_dict(state)
+        learner.algo = type(learner.algo)(**{**vars(learner.algo), **algo_changes})
+    stats: dict = {}
+
+    def work() -> None:
+        generators = {g: torch.Generator().manual_seed(0) for g in learners}
+        with previous_code_path(learners.values(), enabled=legacy):
+            stats.update(update_groups(learners, batch, generators, parallel=parallel))
+        for g, (_, state) in saved.items():
+            learners[g].load_state_dict(state)
+
+    try:
+        if warm_up:
+            work()
+        seconds = best_seconds(work, device, repeats)
+    finally:
+        for g, (algo, _) in saved.items():
+            learners[g].algo = algo
+    return seconds, stats
+
+
+def bench_update(learners: dict, batch, size: int, parallel: bool, device: str) -> float:
+    """Samples/s of every group's whole ``update``: one epoch over the batch in minibatches of ``size``."""
+    seconds, _ = time_updates(learners, batch, device, parallel=parallel, minibatch_size=size, num_epochs=1)
     return sum(int(learner.train_mask(batch).sum()) for learner in learners.values()) / seconds
 
 
@@ -195,23 +222,21 @@ def bench_ppo_rllib_iteration(device: str) -> dict:
         learner.prepare(batch)
     prepare_s = time.perf_counter() - start
     # an update of 1 epoch and one of 2: their difference is an epoch, the rest the update's fixed cost
-    saved = {g: (learner.algo, learner.state_dict()) for g, learner in learners.items()}
     out = {"collect_s": collect_s, "prepare_s": prepare_s}
     parallel_ok = torch.device(device).type == "cpu"
     for name, legacy, parallel in (("previous", True, False), ("now", False, parallel_ok)):
         seconds, stats = {}, {}
         for epochs in (1, 2):
-            for learner in learners.values():
-                learner.algo = type(algo)(**{**vars(algo), "num_epochs": epochs})
-            generators = {g: torch.Generator().manual_seed(0) for g in learners}
-
-            def work(legacy=legacy, parallel=parallel, generators=generators, stats=stats) -> None:
-                with previous_code_path(learners.values(), enabled=legacy):
-                    stats.update(update_groups(learners, batch, generators, parallel=parallel))
-                for g, (_, state) in saved.items():
-                    learners[g].load_state_dict(state)
-
-            seconds[epochs] = best_seconds(work, device, repeats=2)
+            seconds[epochs], stats = time_updates(
+                learners,
+                batch,
+                device,
+                parallel=parallel,
+                legacy=legacy,
+                repeats=2,
+                warm_up=False,
+                num_epochs=epochs,
+            )
         epoch_s = seconds[2] - seconds[1]
         update_s = seconds[1] + (algo.num_epochs - 1) * epoch_s
         out[name] = {
@@ -220,8 +245,6 @@ def bench_ppo_rllib_iteration(device: str) -> dict:
             "iteration_s": collect_s + update_s,
             "sgd_steps": {g: int(s["sgd_steps"]) // 2 * algo.num_epochs for g, s in stats.items()},
         }
-    for g, (a, _) in saved.items():
-        learners[g].algo = a
     out["speedup"] = out["previous"]["iteration_s"] / out["now"]["iteration_s"]
     return out
 
