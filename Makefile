@@ -29,7 +29,7 @@ $(STAMP): pyproject.toml $(LOCK)
 	python3 -m venv .venv
 	$(PIP) install -q -c $(LOCK) pip setuptools
 	$(PIP) install -q -c $(LOCK) $(TORCH_FLAGS) torch
-	$(PIP) install -q -r $(LOCK) -c $(LOCK) $(TORCH_FLAGS)
+	$(PIP) install -q -r requirements.lock -c requirements.lock $(TORCH_FLAGS)  # the whole lock, pinned
 	$(PIP) install -q --no-deps --no-build-isolation -e ".[$(EXTRAS)]"
 	$(PIP) check
 	touch $(STAMP)
