@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -375,12 +374,7 @@ class GroupLearner:
     #: The loss module's outputs averaged into the iteration's stats (those it produces).
     LOGGED = ("loss_objective", "loss_critic", "loss_entropy", "loss_kl", "entropy", "clip_fraction", "kl")
 
-    def update(
-        self,
-        batch: TensorDictBase,
-        generator: torch.Generator | None = None,
-        between_steps: Callable[[], None] | None = None,
-    ) -> dict[str, float]:
+    def update(self, batch: TensorDictBase, generator: torch.Generator | None = None) -> dict[str, float]:
         """Several epochs of minibatch SGD on the prepared batch; the iteration's mean losses and stats.
 
         Nothing is read back to the host inside the loop (on a GPU each read is a sync): every step's
@@ -404,8 +398,6 @@ class GroupLearner:
                     shuffled = data[order]  # one gather per epoch; its minibatches are then slices (views)
                     for start in range(0, rows, size):
                         out = self.sgd_step(shuffled[start : start + size])
-                        if between_steps is not None:
-                            between_steps()
                         steps.append(out.select(*self.LOGGED, "loss", strict=False))
         except (RuntimeError, ValueError) as err:  # torch's distributions refuse non-finite parameters
             failure = err

@@ -3,8 +3,9 @@
 The groups' updates are independent: each reads the same batch and changes only its own actor, critic and
 optimizer. At the paper's minibatch of 128 one update barely uses a second core (an SGD step is many
 small operations, each too short to split across threads), so on a CPU the groups update side by side:
-this process updates the largest group while a process forked for each other group updates that one,
-and takes the forked processes' threads back for the rest of its update once they are done. The
+this process updates the largest group while a process forked for each other group updates that one.
+(This process keeps one thread per group until all are done: taking threads back when a child finishes
+would make the thread count, and so the float rounding, depend on timing, and runs not repeatable.) The
 fork shares the batch copy-on-write; the child sends back its group's new state and its random generator's,
 and this process loads them, so the result is the sequential one (up to the float rounding of a different
 thread count), whatever the checkpoint, resume or undo around it.
@@ -52,16 +53,9 @@ def update_groups(
     children = {g: _fork_update(learners[g], batch, generators[g]) for g in groups if g != here}
     threads = torch.get_num_threads()
     torch.set_num_threads(max(1, threads - len(children)))
-    waiting = dict(children)
-
-    def take_back_threads() -> None:  # the forked groups are done: the rest of this update gets every thread
-        if waiting and all(receiver.poll() for _, receiver in waiting.values()):
-            waiting.clear()
-            torch.set_num_threads(threads)
-
     outcomes: dict[str, object] = {}
     try:
-        outcomes[here] = learners[here].update(batch, generators[here], take_back_threads)
+        outcomes[here] = learners[here].update(batch, generators[here])
     except Exception as err:  # raised below, in group order, as a sequential update would
         outcomes[here] = err
     finally:
