@@ -6,6 +6,7 @@ STAMP := .venv/.installed-stamp
 LOCK := requirements.lock
 EXTRAS := dev,ray
 REPRO_DIR ?= outputs/cpu_repro
+PILOT_DIR ?= outputs/role_pilot
 DEVICE ?= cpu
 # TORCH=cpu installs torch from PyTorch's CPU wheel index (no CUDA libraries); the default is the plain
 # package index's build, which carries CUDA on Linux.
@@ -14,7 +15,7 @@ TORCH_CPU_INDEX := https://download.pytorch.org/whl/cpu
 # pip prefers 2.13.0+cpu there over the plain 2.13.0: a local label sorts above the bare version.
 TORCH_FLAGS := $(if $(filter cpu,$(TORCH)),--extra-index-url $(TORCH_CPU_INDEX),)
 
-.PHONY: help install lock check-lock run test test-slow test-all bench lint format reproduce clean
+.PHONY: help install lock check-lock run test test-slow test-all bench lint format pilot reproduce clean
 
 help:  ## this list
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F ':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
@@ -68,6 +69,14 @@ bench: install  ## speed of the env layer, the learner and the trainer, as ratio
 	$(PY) benchmarks/bench_train.py --device $(DEVICE)
 	$(PY) benchmarks/bench_hunt.py --device $(DEVICE)
 	$(PY) benchmarks/bench_pettingzoo.py
+
+# Which role reads Algorithm 1 best: one seed each, two runs at a time (run again after a kill: it resumes).
+pilot: install  ## the role pilot: baseline and max-reward per role, one seed, into outputs/role_pilot
+	printf '%s\n' 'baseline selfplay=none' 'teammates selfplay=max_reward selfplay/role=teammates' \
+		'restart selfplay=max_reward selfplay/role=restart' 'opponents selfplay=max_reward selfplay/role=opponents' \
+		| xargs -P 2 -L 1 sh -c 'mkdir -p $(PILOT_DIR) && $(PY) -m marl_sp.train experiment=role_pilot \
+			hydra.run.dir=$(PILOT_DIR)/$$0 "$$@" > $(PILOT_DIR)/$$0.log 2>&1'
+	$(PY) -m marl_sp.report $(PILOT_DIR) --out $(PILOT_DIR)/report
 
 # The paper's comparison scaled to ~40 minutes on 2 cores, its report and cross-play, into docs/results.
 reproduce: install  ## the paper's comparison at CPU scale, into docs/results

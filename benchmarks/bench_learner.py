@@ -9,7 +9,8 @@
       limit for the groups updating side by side;
     - ``step``: one group's ``GroupLearner.sgd_step`` (TorchRL's loss, minibatches as slices);
     - ``update``: both groups' whole update as training runs it (GAE, then one epoch over the batch),
-      one after another and side by side (``parallel_updates``).
+      one after another and side by side (``parallel_updates``); ``apart`` without joint gradient
+      clipping (as ``ppo_rllib``), so that each group's actor and critic descend in different workers.
     Every figure is printed as a ratio to ``bare`` at its minibatch and to the best large-minibatch
     (4,096) rate, the machine's limit.
 (2) One ``ppo_rllib`` iteration (the paper's Table 1: 4,000 env steps = 300k agent transitions, 30 epochs
@@ -30,6 +31,7 @@ import torch
 from common import pursuit_learners  # benchmarks/common.py
 from torch import nn
 
+from marl_sp.ppo import PARTS
 from marl_sp.updates import update_groups
 
 SIZES = (128, 1024, 4096)
@@ -149,7 +151,8 @@ def bench_sgd(device: str, seconds: float) -> dict:
         for g, learner in learners.items()
     ]
     bare = bares[0]
-    out: dict = {k: {} for k in ("bare", "bare_side_by_side", "step", "update_sequential", "update_parallel")}
+    modes = ("update_sequential", "update_parallel", "update_parallel_apart")
+    out: dict = {k: {} for k in ("bare", "bare_side_by_side", "step", *modes)}
     for size in SIZES:
         out["bare"][size] = rate(lambda s=size: bare.step(s), size, seconds, device)
         if torch.device(device).type == "cpu":
@@ -161,9 +164,13 @@ def bench_sgd(device: str, seconds: float) -> dict:
             start[0] = (start[0] + size) % (len(shuffled) - size)
 
         out["step"][size] = rate(step, size, seconds, device)
-        for mode, parallel in (("update_sequential", False), ("update_parallel", True)):
+        for mode in modes:
+            parallel = mode != "update_sequential"
             if not parallel or torch.device(device).type == "cpu":  # CUDA cannot be forked
-                out[mode][size] = bench_update(learners, batch, size, parallel, device)
+                # "apart": without joint gradient clipping (as ppo_rllib), each group's actor and critic
+                # descend in different workers
+                clip = {"max_grad_norm": None} if mode == "update_parallel_apart" else {}
+                out[mode][size] = bench_update(learners, batch, size, parallel, device, **clip)
     return out
 
 
@@ -202,9 +209,11 @@ def time_updates(
     return seconds, stats
 
 
-def bench_update(learners: dict, batch, size: int, parallel: bool, device: str) -> float:
+def bench_update(learners: dict, batch, size: int, parallel: bool, device: str, **algo_changes) -> float:
     """Samples/s of every group's whole ``update``: one epoch over the batch in minibatches of ``size``."""
-    seconds, _ = time_updates(learners, batch, device, parallel=parallel, minibatch_size=size, num_epochs=1)
+    seconds, _ = time_updates(
+        learners, batch, device, parallel=parallel, minibatch_size=size, num_epochs=1, **algo_changes
+    )
     return sum(int(learner.train_mask(batch).sum()) for learner in learners.values()) / seconds
 
 
@@ -259,7 +268,10 @@ class previous_code_path:
     def __enter__(self):
         if self.enabled:
             for learner in self.learners:
-                learner.loss.forward = learner.loss.reference_forward
+                # TorchRL's forward for every step, whatever parts the step asks for
+                learner.loss.part_losses = lambda td, parts=PARTS, loss=learner.loss: loss.reference_forward(
+                    td
+                )
                 learner.loss.log_explained_variance = True
                 learner.sgd_step = _gather_by_index(learner.sgd_step)
         return self
@@ -267,14 +279,14 @@ class previous_code_path:
     def __exit__(self, *exc) -> None:
         if self.enabled:
             for learner in self.learners:
-                del learner.loss.forward, learner.sgd_step
+                del learner.loss.part_losses, learner.sgd_step
                 learner.loss.log_explained_variance = False
 
 
 def _gather_by_index(sgd_step):
-    def step(minibatch):
+    def step(minibatch, parts=PARTS):
         index = torch.arange(minibatch.shape[0], device=minibatch.device)
-        return sgd_step(minibatch[index])  # a fancy-index gather, as the previous code made per step
+        return sgd_step(minibatch[index], parts)  # a fancy-index gather, as the previous code made per step
 
     return step
 

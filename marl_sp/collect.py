@@ -73,8 +73,8 @@ class BatchCollector:
             raise ValueError(f"collector.num_workers must be an integer >= 1, got {num_workers!r}")
         if num_envs % num_workers:
             raise ValueError(
-                f"collector.num_workers ({num_workers}) must divide the number of worlds ({num_envs} = "
-                "algo.frames_per_batch / algo.rollout_fragment)"
+                f"collector.num_workers ({num_workers}) must divide the number of worlds ({num_envs}: "
+                "algo.num_worlds, or algo.frames_per_batch / algo.rollout_fragment)"
             )
         common = dict(
             frames_per_batch=frames_per_batch, total_frames=-1, auto_register_policy_transforms=False

@@ -26,6 +26,9 @@ from torchrl.objectives.value import GAE
 
 from marl_sp.models import ModelFactory
 
+#: The two parts of a group's learner, each with its own parameters and loss terms.
+PARTS = ("actor", "critic")
+
 
 @dataclass
 class PPOSettings:
@@ -33,7 +36,10 @@ class PPOSettings:
 
     name: str = "ppo"
     frames_per_batch: int = 1000  # env steps per iteration, all worlds together (RLlib's train_batch_size)
-    rollout_fragment: int = 125  # steps per world per iteration; frames_per_batch / rollout_fragment worlds
+    rollout_fragment: int = 125  # steps GAE runs over before it bootstraps (RLlib's rollout_fragment_length)
+    # Worlds stepped together. null: one fragment per world per iteration (frames_per_batch / rollout_fragment
+    # worlds). Fewer is RLlib's layout: a few long-running worlds, each giving several consecutive fragments.
+    num_worlds: int | None = None
     num_epochs: int = 4
     minibatch_size: int = 2048  # agent transitions per SGD step
     lr: float = 1e-3
@@ -60,7 +66,19 @@ class PPOSettings:
         if self.frames_per_batch % self.rollout_fragment:
             raise ValueError(
                 f"algo.frames_per_batch ({self.frames_per_batch}) must be a multiple of "
-                f"algo.rollout_fragment ({self.rollout_fragment}): each world collects one fragment"
+                f"algo.rollout_fragment ({self.rollout_fragment}): each world collects whole fragments"
+            )
+        fragments = self.frames_per_batch // self.rollout_fragment
+        if self.num_worlds is not None and (
+            isinstance(self.num_worlds, bool)
+            or not isinstance(self.num_worlds, int)
+            or self.num_worlds < 1
+            or fragments % self.num_worlds
+        ):
+            raise ValueError(
+                f"algo.num_worlds={self.num_worlds!r} must be null or a positive divisor of the batch's "
+                f"{fragments} fragments (frames_per_batch {self.frames_per_batch} / rollout_fragment "
+                f"{self.rollout_fragment}), so that every world collects whole fragments"
             )
         for key in ("lr", "clip_epsilon", "gamma"):
             if not getattr(self, key) > 0:
@@ -78,8 +96,8 @@ class PPOSettings:
 
     @property
     def num_envs(self) -> int:
-        """Worlds stepped together, one rollout fragment each per iteration."""
-        return self.frames_per_batch // self.rollout_fragment
+        """Worlds stepped together: ``num_worlds``, or one rollout fragment each per iteration."""
+        return self.num_worlds or self.frames_per_batch // self.rollout_fragment
 
     def check_minibatch(self, group: str, n_agents: int) -> None:
         """A minibatch larger than the group's whole batch is a configuration error."""
@@ -89,6 +107,14 @@ class PPOSettings:
                 f"algo.minibatch_size ({self.minibatch_size}) is larger than group {group!r}'s batch of "
                 f"{batch} agent transitions (frames_per_batch {self.frames_per_batch} x {n_agents} agents)"
             )
+
+
+def as_fragments(batch: TensorDictBase, fragment: int) -> TensorDictBase:
+    """A ``[worlds, T]`` batch as ``[worlds * T / fragment, fragment]`` rows of consecutive steps, so that
+    GAE bootstraps from the critic at every fragment's end, as RLlib's sampler does (``truncate_episodes``),
+    however many fragments a world collected in a row (``algo.num_worlds``)."""
+    worlds, steps = batch.shape
+    return batch if steps == fragment else batch.reshape(worlds * steps // fragment, fragment)
 
 
 def current_policy_steps(group: TensorDictBase) -> torch.Tensor:
@@ -130,27 +156,36 @@ class RLlibClipPPOLoss(ClipPPOLoss):
         self.penalise_kl = kl_coeff > 0  # a coefficient of 0 stays 0; a plain bool reads no device value
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.part_losses(tensordict, PARTS)
+
+    def part_losses(self, tensordict: TensorDictBase, parts: tuple[str, ...] = PARTS) -> TensorDictBase:
+        """The loss terms of ``parts``: the actor's (surrogate, entropy bonus, KL penalty) and/or the
+        critic's. Each part's terms depend only on that part's parameters, so without joint gradient
+        clipping the two parts can descend separately (``GroupLearner.separable``)."""
         keys = self.tensor_keys
-        old = self.actor_network.module[-1].get_dist(tensordict)  # from the parameters stored at collection
-        tensordict = tensordict.clone(False)  # the actor writes its new parameters into the shallow copy
-        advantage = tensordict.get(keys.advantage)
-        log_prob, dist, _ = self._get_cur_log_prob(tensordict)
-        log_weight = (log_prob - tensordict.get(keys.sample_log_prob)).unsqueeze(-1)
-        clipped = log_weight.clamp(*self._clip_bounds)
-        gain = torch.minimum(log_weight.exp() * advantage, clipped.exp() * advantage)
-        losses = {"loss_objective": -gain}
-        out = TensorDict({"clip_fraction": (clipped != log_weight).to(log_weight.dtype).mean()})
-        if self.entropy_bonus:
-            entropy = self._get_entropy(dist, adv_shape=advantage.shape[:-1])
-            out.set("entropy", entropy.detach().mean())
-            losses["loss_entropy"] = self._weighted_loss_entropy(entropy)
-        loss_critic, value_clip_fraction, _ = self.loss_critic(tensordict)
-        losses["loss_critic"] = loss_critic
-        if value_clip_fraction is not None:
-            out.set("value_clip_fraction", value_clip_fraction)
-        for name, value in losses.items():
-            out.set(name, self._reduce_loss(value, tensordict).squeeze(-1))
-        return self._add_kl(out, old, dist, tensordict)
+        tensordict = tensordict.clone(False)  # the actor and critic write their outputs into the copy
+        out = TensorDict()
+        if "actor" in parts:
+            old = self.actor_network.module[-1].get_dist(tensordict)  # from the stored parameters
+            advantage = tensordict.get(keys.advantage)
+            log_prob, dist, _ = self._get_cur_log_prob(tensordict)
+            log_weight = (log_prob - tensordict.get(keys.sample_log_prob)).unsqueeze(-1)
+            clipped = log_weight.clamp(*self._clip_bounds)
+            gain = torch.minimum(log_weight.exp() * advantage, clipped.exp() * advantage)
+            out.set("loss_objective", self._reduce_loss(-gain, tensordict).squeeze(-1))
+            out.set("clip_fraction", (clipped != log_weight).to(log_weight.dtype).mean())
+            if self.entropy_bonus:
+                entropy = self._get_entropy(dist, adv_shape=advantage.shape[:-1])
+                out.set("entropy", entropy.detach().mean())
+                loss_entropy = self._weighted_loss_entropy(entropy)
+                out.set("loss_entropy", self._reduce_loss(loss_entropy, tensordict).squeeze(-1))
+            self._add_kl(out, old, dist, tensordict)
+        if "critic" in parts:
+            loss_critic, value_clip_fraction, _ = self.loss_critic(tensordict)
+            out.set("loss_critic", self._reduce_loss(loss_critic, tensordict).squeeze(-1))
+            if value_clip_fraction is not None:
+                out.set("value_clip_fraction", value_clip_fraction)
+        return out
 
     def reference_forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """TorchRL's own ``ClipPPOLoss.forward`` plus the KL term: what ``forward`` must equal."""
@@ -311,6 +346,12 @@ class GroupLearner:
         self.gae.set_keys(**keys)
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=algo.lr, fused=True)
         self.parameters = list(self.loss.parameters())
+        # each part's parameters, as their indices in the optimizer's state
+        position = {id(p): i for i, p in enumerate(self.parameters)}
+        self.part_indices = {
+            "actor": [position[id(p)] for p in self.actor.parameters()],
+            "critic": [position[id(p)] for p in self.critic.parameters()],
+        }
 
     # ------------------------------------------------------------------ advantages
     @torch.no_grad()
@@ -375,7 +416,20 @@ class GroupLearner:
     LOGGED = ("loss_objective", "loss_critic", "loss_entropy", "loss_kl", "entropy", "clip_fraction", "kl")
 
     def update(self, batch: TensorDictBase, generator: torch.Generator | None = None) -> dict[str, float]:
-        """Several epochs of minibatch SGD on the prepared batch; the iteration's mean losses and stats.
+        """``prepare`` the batch, then ``descend``: the iteration's critic fit, mean losses and stats."""
+        return {**self.prepare(batch), **self.descend(batch, generator)}
+
+    @property
+    def separable(self) -> bool:
+        """Whether the actor and the critic can descend apart (``descend(parts=...)``) with the result of
+        descending together: their parameters and loss terms are disjoint and Adam is elementwise, so only
+        clipping the gradients' joint norm (``algo.max_grad_norm``) couples them."""
+        return not self.algo.max_grad_norm
+
+    def descend(
+        self, batch: TensorDictBase, generator: torch.Generator | None = None, parts: tuple[str, ...] = PARTS
+    ) -> dict[str, float]:
+        """Several epochs of minibatch SGD on the prepared batch for ``parts``; their mean losses and stats.
 
         Nothing is read back to the host inside the loop (on a GPU each read is a sync): every step's
         outputs stay on the device, stacked and averaged once at the end. A non-finite loss is caught
@@ -383,12 +437,18 @@ class GroupLearner:
         parameters and optimizer state stay those of the iteration's start. (TorchRL's loss itself still
         checks its analytic entropy for finiteness each step, one small read of its own.)
         """
-        stats = self.prepare(batch)
+        if not set(parts) <= set(PARTS) or not parts:
+            raise ValueError(f"parts={parts!r}: choose among {PARTS}")
+        if set(parts) != set(PARTS) and not self.separable:
+            raise ValueError(
+                f"group {self.group!r}: the actor and critic descend together under "
+                f"algo.max_grad_norm={self.algo.max_grad_norm} (it clips their joint gradient norm)"
+            )
         data = self.training_view(batch)
         rows = data.shape[0]
         per_row = self.n_agents if self.centralised else 1
         size = max(1, self.algo.minibatch_size // per_row)
-        backup = self._backup()
+        backup = self.backup()
         steps: list[TensorDictBase] = []
         failure: Exception | None = None
         try:
@@ -397,7 +457,7 @@ class GroupLearner:
                     order = torch.randperm(rows, generator=generator, device="cpu").to(data.device)
                     shuffled = data[order]  # one gather per epoch; its minibatches are then slices (views)
                     for start in range(0, rows, size):
-                        out = self.sgd_step(shuffled[start : start + size])
+                        out = self.sgd_step(shuffled[start : start + size], parts)
                         steps.append(out.select(*self.LOGGED, "loss", strict=False))
         except (RuntimeError, ValueError) as err:  # torch's distributions refuse non-finite parameters
             failure = err
@@ -405,19 +465,19 @@ class GroupLearner:
         if not steps:  # nothing to learn from (no transition of the current policy), or step 1 failed
             if failure is not None:
                 raise failure
-            return {**stats, "sgd_steps": 0.0}
+            return {"sgd_steps": 0.0}
         outputs = torch.stack(steps)  # [sgd steps]
         finite = torch.isfinite(outputs.get("loss"))
         if not bool(finite.all()):  # the one sync of the update
-            self._restore(backup)
+            self.restore(backup)
             bad = int((~finite).nonzero()[0])
-            parts = ", ".join(f"{k}={float(v):.4g}" for k, v in outputs[bad].items())
+            values = ", ".join(f"{k}={float(v):.4g}" for k, v in outputs[bad].items())
             raise FloatingPointError(
                 f"non-finite PPO loss for group {self.group!r} at SGD step {bad} "
-                f"(epoch {bad // steps_per_epoch}: {parts}); the update was undone"
+                f"(epoch {bad // steps_per_epoch}: {values}); the update was undone"
             ) from failure
         if failure is not None:
-            self._restore(backup)
+            self.restore(backup)
             if not _is_non_finite_sampling(failure):
                 raise failure
             # the loss stayed finite, but a step blew the parameters up and the next one sampled from them
@@ -426,15 +486,15 @@ class GroupLearner:
                 "the actor's distribution non-finite: an earlier step of this update blew the parameters up "
                 f"(a learning rate too large? algo.lr={self.algo.lr:g}); the update was undone"
             ) from None
+        stats: dict[str, float] = {}
         keys = [k for k in self.LOGGED if k in outputs.keys() and k != "kl"]
-        last_epoch = len(steps) // self.algo.num_epochs
         means = [outputs.get(k).float().mean() for k in keys]
-        means.append(outputs.get("kl")[-last_epoch:].float().mean())  # RLlib adapts on the last epoch's KL
-        *means, mean_kl = torch.stack(means).tolist()
-        stats.update(zip(keys, means, strict=True))
-        stats["kl"] = mean_kl
-        if self.algo.kl_coeff > 0:
-            self.loss.update_kl_coeff(mean_kl)
+        if "actor" in parts:  # RLlib adapts its KL coefficient to the last epoch's mean KL
+            keys.append("kl")
+            means.append(outputs.get("kl")[-(len(steps) // self.algo.num_epochs) :].float().mean())
+        stats.update(zip(keys, torch.stack(means).tolist(), strict=True))
+        if "actor" in parts and self.algo.kl_coeff > 0:
+            self.loss.update_kl_coeff(stats["kl"])
             stats["kl_coeff"] = float(self.loss.kl_coeff)
         stats["sgd_steps"] = float(len(steps))
         return stats
@@ -454,12 +514,13 @@ class GroupLearner:
             torch.manual_seed(seed)
             yield
 
-    def sgd_step(self, minibatch: TensorDictBase) -> TensorDictBase:
-        """One gradient step on a minibatch; the loss module's outputs, with their sum as ``loss``.
+    def sgd_step(self, minibatch: TensorDictBase, parts: tuple[str, ...] = PARTS) -> TensorDictBase:
+        """One gradient step of ``parts`` on a minibatch; their loss terms, with their sum as ``loss``.
 
         It does not check the loss (that would read it back to the host every step): ``update`` does, once.
+        A part left out gets no gradient, so Adam leaves its parameters and moments as they were.
         """
-        out = self.loss(minibatch)
+        out = self.loss.part_losses(minibatch, parts)
         loss = sum(v for k, v in out.items() if k.startswith("loss_"))
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -469,14 +530,14 @@ class GroupLearner:
         out.set("loss", loss.detach())
         return out.detach()
 
-    def _backup(self) -> dict:
+    def backup(self) -> dict:
         """The parameters and optimizer state, copied on the device (cheap next to an iteration's SGD)."""
         return {
             "parameters": [p.detach().clone() for p in self.parameters],
             "optimizer": copy.deepcopy(self.optimizer.state_dict()),
         }
 
-    def _restore(self, backup: dict) -> None:
+    def restore(self, backup: dict) -> None:
         with torch.no_grad():
             for param, saved in zip(self.parameters, backup["parameters"], strict=True):
                 param.copy_(saved)
@@ -496,6 +557,20 @@ class GroupLearner:
         self.critic.load_state_dict(state["critic"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.loss.kl_coeff.copy_(state["kl_coeff"])
+
+    def load_part_state(self, state: dict, parts: tuple[str, ...]) -> None:
+        """From a ``state_dict()``, only what ``descend(parts=parts)`` changes: those parts' parameters and
+        Adam moments (and the KL coefficient with the actor)."""
+        modules = {"actor": self.actor, "critic": self.critic}
+        optimizer = self.optimizer.state_dict()
+        for part in parts:
+            modules[part].load_state_dict(state[part])
+            for index in self.part_indices[part]:
+                if index in state["optimizer"]["state"]:
+                    optimizer["state"][index] = state["optimizer"]["state"][index]
+        self.optimizer.load_state_dict(optimizer)
+        if "actor" in parts:
+            self.loss.kl_coeff.copy_(state["kl_coeff"])
 
     # ------------------------------------------------------------------ numerical health
     @torch.no_grad()

@@ -31,7 +31,7 @@ from marl_sp.envs.stats import EpisodeStats, mean_records
 from marl_sp.envs.tasks import Task, make_task
 from marl_sp.loggers import CSVLogger
 from marl_sp.models import ModelFactory
-from marl_sp.ppo import GroupLearner, PPOSettings
+from marl_sp.ppo import GroupLearner, PPOSettings, as_fragments
 from marl_sp.run import EXIT_STOPPED, RunDir
 from marl_sp.selfplay.selfplay import collection_policy, make_selfplay
 from marl_sp.updates import parallel_by_default, update_groups
@@ -157,11 +157,12 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
                     g: {**sp.after_collection(counters["iteration"] + 1, batch, ended), **sp.metrics()}
                     for g, sp in selfplay.items()
                 }
+                fragments = as_fragments(batch, algo.rollout_fragment)
                 learned = update_groups(
-                    {g: learners[g] for g in train_groups}, batch, generators, parallel=parallel
+                    {g: learners[g] for g in train_groups}, fragments, generators, parallel=parallel
                 )
                 for g in train_groups:  # before the next collection samples, before a checkpoint keeps them
-                    learners[g].check_finite(batch)
+                    learners[g].check_finite(fragments)
                 t2 = time.perf_counter()
 
                 counters["iteration"] += 1
@@ -291,7 +292,7 @@ def _extra_loggers(cfg: DictConfig, config: dict, run_dir: Path, saved: dict | N
 
 def record_derived(cfg: DictConfig, algo: PPOSettings, model: ModelFactory) -> None:
     """Write what the run derives into its config, so the saved config (checkpoint, run.json, wandb) shows
-    what ran: the number of worlds (``frames_per_batch / rollout_fragment``) and whether the env returns
+    what ran: the number of worlds (``algo.num_envs``) and whether the env returns
     the global state (the model's need)."""
     with open_dict(cfg):
         cfg.env.num_envs = algo.num_envs

@@ -1,14 +1,20 @@
 """Each training group's PPO update, one after another or side by side in forked processes.
 
 The groups' updates are independent: each reads the same batch and changes only its own actor, critic and
-optimizer. At the paper's minibatch of 128 one update barely uses a second core (an SGD step is many
-small operations, each too short to split across threads), so on a CPU the groups update side by side:
-this process updates the largest group while a process forked for each other group updates that one.
-(This process keeps one thread per group until all are done: taking threads back when a child finishes
-would make the thread count, and so the float rounding, depend on timing, and runs not repeatable.) The
-fork shares the batch copy-on-write; the child sends back its group's new state and its random generator's,
-and this process loads them, so the result is the sequential one (up to the float rounding of a different
-thread count), whatever the checkpoint, resume or undo around it.
+optimizer. So, where a learner is ``separable`` (no clipping of the joint gradient norm), are its actor's
+and its critic's descents. At the paper's minibatch of 128 one SGD stream barely uses a second core (a step
+is many small operations, each too short to split across threads), so on a CPU the updates run as several
+streams at once: ``plan`` splits them into units (a group, or one part of a separable group) and deals the
+units to one worker per thread, heaviest first, so that the workers' loads come out even (on Adversarial
+Pursuit: the prey's actor and the predators' actor in one worker, both critics in the other). This process
+is the first worker; a process forked for each other worker runs its units one after another.
+
+Every group's values and advantages are computed first, here, with all the threads. (This process keeps one
+thread per worker until all are done: taking threads back when a child finishes would make the thread
+count, and so the float rounding, depend on timing, and runs not repeatable.) The fork shares the batch
+copy-on-write; a child sends back its units' new states and random generators', and this process loads
+them, so the result is the sequential one (up to the float rounding of a different thread count), whatever
+the checkpoint, resume or undo around it.
 
 A forked child runs single-threaded: the OpenMP runtime PyTorch uses on CPU cannot start new threads
 after a fork. CUDA cannot be forked at all, so on a GPU the updates run one after another.
@@ -17,15 +23,15 @@ after a fork. CUDA cannot be forked at all, so on a GPU the updates run one afte
 from __future__ import annotations
 
 import io
-import json
 import multiprocessing
 import traceback
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
 
-from marl_sp.ppo import GroupLearner
+from marl_sp.ppo import PARTS, GroupLearner
 
 #: Errors of a forked update raised again here as themselves (the rest as RuntimeError).
 ERRORS = {e.__name__: e for e in (FloatingPointError, ValueError, RuntimeError, KeyboardInterrupt)}
@@ -34,7 +40,39 @@ ERRORS = {e.__name__: e for e in (FloatingPointError, ValueError, RuntimeError, 
 def parallel_by_default(device: str, groups: int) -> bool:
     """``parallel_updates=auto``: side by side on a CPU, when torch may use more than one thread (a run
     given ``torch_threads=1``, e.g. one of several jobs sharing the machine, keeps to its one core)."""
-    return torch.device(device).type == "cpu" and groups > 1 and torch.get_num_threads() >= 2
+    return torch.device(device).type == "cpu" and groups > 0 and torch.get_num_threads() >= 2
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One stream of SGD: a group's ``parts`` (both, or the actor's or critic's alone), of some ``load``."""
+
+    group: str
+    parts: tuple[str, ...]
+    load: float
+
+
+def plan(learners: Mapping[str, GroupLearner], workers: int) -> list[list[Unit]]:
+    """The units dealt to at most ``workers`` workers, each unit to the least loaded so far, heaviest first
+    (loads in agent transitions: each part of a group counts half of it). The first worker's is heaviest."""
+    units = []
+    for group, learner in learners.items():
+        if learner.separable and workers > 1:
+            units += [Unit(group, (part,), learner.n_agents / 2) for part in PARTS]
+        else:
+            units.append(Unit(group, PARTS, float(learner.n_agents)))
+    dealt: list[list[Unit]] = [[] for _ in range(min(workers, len(units)))]
+    for unit in sorted(units, key=lambda u: -u.load):  # stable: ties keep the groups' order
+        min(dealt, key=lambda w: sum(u.load for u in w)).append(unit)
+    merged = []
+    for worker in dealt:  # a group whose two parts met in one worker descends as one unit there
+        by_group: dict[str, list[Unit]] = {}
+        for unit in worker:
+            by_group.setdefault(unit.group, []).append(unit)
+        merged.append(
+            [Unit(g, PARTS, sum(u.load for u in us)) if len(us) > 1 else us[0] for g, us in by_group.items()]
+        )
+    return sorted(merged, key=lambda w: -sum(u.load for u in w))
 
 
 def update_groups(
@@ -46,73 +84,117 @@ def update_groups(
 ) -> dict[str, dict[str, float]]:
     """Every learner's ``update`` on ``batch`` with its own generator; their stats, by group."""
     groups = list(learners)
-    if not parallel or len(groups) < 2:
+    workers = plan(learners, torch.get_num_threads()) if parallel else []
+    if len(workers) < 2:
         return {g: learners[g].update(batch, generators[g]) for g in groups}
-    # the group with the most agent transitions stays here, where all the threads are left
-    here = max(groups, key=lambda g: learners[g].n_agents)
-    children = {g: _fork_update(learners[g], batch, generators[g]) for g in groups if g != here}
+    stats = {g: learners[g].prepare(batch) for g in groups}  # with every thread, before the fork
+    here, *elsewhere = workers
+    children = [_fork(worker, learners, batch, generators) for worker in elsewhere]
+    # a group split between this process and a child is undone here if the child's part fails
+    split = {u.group for u in here if u.parts != PARTS}
+    backups = {g: learners[g].backup() for g in split}
     threads = torch.get_num_threads()
     torch.set_num_threads(max(1, threads - len(children)))
-    outcomes: dict[str, object] = {}
+    outcomes: dict[tuple[str, tuple[str, ...]], object] = {}
     try:
-        outcomes[here] = learners[here].update(batch, generators[here])
-    except Exception as err:  # raised below, in group order, as a sequential update would
-        outcomes[here] = err
+        outcomes.update(_run(here, learners, batch, generators))
     finally:
         torch.set_num_threads(threads)
-        outcomes.update({g: _join(g, *child) for g, child in children.items()})
+        for worker, child in zip(elsewhere, children, strict=True):
+            outcomes.update(_join(worker, *child))
+    errors = {
+        g: [o for (h, _), o in outcomes.items() if h == g and isinstance(o, BaseException)] for g in groups
+    }
+    for group, backup in backups.items():
+        if errors[group]:  # undo this process's part too: the group's update failed
+            learners[group].restore(backup)
     for group in groups:  # the first group's failure, as one after another would have met it first
-        if isinstance(outcomes[group], BaseException):
-            raise outcomes[group]
-    results = {here: outcomes[here]}
-    for group in children:
-        state, generator_state, stats = outcomes[group]
-        learners[group].load_state_dict(state)
-        generators[group].set_state(generator_state)
-        results[group] = stats
-    return {g: results[g] for g in groups}
+        if errors[group]:
+            raise errors[group][0]
+    here_units = {(u.group, u.parts) for u in here}
+    for (group, parts), outcome in outcomes.items():
+        if (group, parts) in here_units:
+            stats[group].update(outcome)
+            continue
+        state, generator_state, unit_stats = outcome
+        learners[group].load_part_state(state, parts)
+        generators[group].set_state(generator_state)  # both parts of a group draw the same
+        stats[group].update(unit_stats)
+    return {g: _in_order(stats[g]) for g in groups}
 
 
-def _fork_update(learner: GroupLearner, batch: TensorDictBase, generator: torch.Generator):
+#: The order of an update's stats, as one learner's ``update`` gives them.
+ORDER = ("explained_variance", "value_target_mean", *GroupLearner.LOGGED, "kl_coeff", "sgd_steps")
+
+
+def _in_order(stats: dict[str, float]) -> dict[str, float]:
+    rank = {k: i for i, k in enumerate(ORDER)}
+    return dict(sorted(stats.items(), key=lambda item: rank.get(item[0], len(rank))))
+
+
+def _run(units, learners, batch, generators) -> dict:
+    """Each unit's ``descend``, one after another; its stats or its error, by (group, parts)."""
+    outcomes = {}
+    for unit in units:
+        try:
+            outcomes[unit.group, unit.parts] = learners[unit.group].descend(
+                batch, generators[unit.group], unit.parts
+            )
+        except Exception as err:  # raised by the caller, in group order, as a sequential update would
+            outcomes[unit.group, unit.parts] = err
+    return outcomes
+
+
+def _fork(units: list[Unit], learners, batch, generators):
     context = multiprocessing.get_context("fork")
     receiver, sender = context.Pipe(duplex=False)
-    process = context.Process(target=_child, args=(learner, batch, generator, sender), daemon=True)
+    process = context.Process(target=_child, args=(units, learners, batch, generators, sender), daemon=True)
     process.start()
     sender.close()
     return process, receiver
 
 
-def _child(learner: GroupLearner, batch: TensorDictBase, generator: torch.Generator, sender) -> None:
+def _child(units, learners, batch, generators, sender) -> None:
     torch.set_num_threads(1)
     try:
-        stats = learner.update(batch, generator)
+        results = []
+        for (group, _), outcome in _run(units, learners, batch, generators).items():
+            if isinstance(outcome, BaseException):  # raised again by the parent, with this traceback
+                text = traceback.format_exception(outcome)
+                results.append({"error": [type(outcome).__name__, str(outcome), "".join(text)]})
+            else:
+                state = learners[group].state_dict()
+                results.append({"state": state, "generator": generators[group].get_state(), "stats": outcome})
         buffer = io.BytesIO()  # tensors as plain bytes: nothing outlives this process
-        torch.save(
-            {"state": learner.state_dict(), "generator": generator.get_state(), "stats": stats}, buffer
-        )
-        sender.send_bytes(b"S" + buffer.getvalue())
-    except BaseException as err:  # the parent raises it again, with this process's traceback
-        failure = [type(err).__name__, str(err), traceback.format_exc()]
-        sender.send_bytes(b"E" + json.dumps(failure).encode())
+        torch.save(results, buffer)
+        sender.send_bytes(buffer.getvalue())
     finally:
         sender.close()
 
 
-def _join(group: str, process, receiver):
+def _join(units: list[Unit], process, receiver) -> dict:
+    """A child's outcomes, by (group, parts): a unit's (state, generator state, stats), or its error."""
     try:
         message = receiver.recv_bytes()
     except EOFError:
         process.join()
-        return RuntimeError(
-            f"the process updating group {group!r} died (exit code {process.exitcode}) before sending "
-            "its result; run with parallel_updates=false to update the groups in this process"
+        died = RuntimeError(
+            f"the process updating group(s) {sorted({u.group for u in units})} died (exit code "
+            f"{process.exitcode}) before sending its result; run with parallel_updates=false to update the "
+            "groups in this process"
         )
+        return {(u.group, u.parts): died for u in units}
     finally:
         receiver.close()
     process.join()
-    if message[:1] == b"E":  # the update failed there
-        name, text, child_traceback = json.loads(message[1:])
-        kind = ERRORS.get(name, RuntimeError)
-        return kind(f"{text}\n(in the process updating group {group!r}; its traceback:\n{child_traceback})")
-    out = torch.load(io.BytesIO(message[1:]), weights_only=True)
-    return out["state"], out["generator"], out["stats"]
+    outcomes = {}
+    for unit, result in zip(units, torch.load(io.BytesIO(message), weights_only=True), strict=True):
+        if "error" in result:
+            name, text, child_traceback = result["error"]
+            where = f"in the process updating group {unit.group!r}'s {'/'.join(unit.parts)}"
+            outcomes[unit.group, unit.parts] = ERRORS.get(name, RuntimeError)(
+                f"{text}\n({where}; its traceback:\n{child_traceback})"
+            )
+        else:
+            outcomes[unit.group, unit.parts] = (result["state"], result["generator"], result["stats"])
+    return outcomes

@@ -24,7 +24,7 @@ from marl_sp.envs.stats import mean_records
 from marl_sp.envs.tasks import make_task
 from marl_sp.evaluate import load_policies, play
 from marl_sp.models import MLP
-from marl_sp.ppo import GroupLearner, PPOSettings, RLlibClipPPOLoss
+from marl_sp.ppo import PARTS, GroupLearner, PPOSettings, RLlibClipPPOLoss
 from marl_sp.run import load_checkpoint
 from marl_sp.scripted import UniformRandomPolicy
 from marl_sp.train import progress_fields, train
@@ -251,14 +251,15 @@ def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(make_cfg, tmp
     train(make_cfg(*TINY, "total_env_steps=400"), tmp_path)
     checkpoint = tmp_path / "checkpoints" / "last.pt"
     good = checkpoint.read_bytes()
-    original = RLlibClipPPOLoss.forward
+    original = RLlibClipPPOLoss.part_losses
 
-    def poisoned(self, td):
-        out = original(self, td)
-        out.set("loss_objective", out.get("loss_objective") * float("nan"))
+    def poisoned(self, td, parts=PARTS):
+        out = original(self, td, parts)
+        if "loss_objective" in out.keys():
+            out.set("loss_objective", out.get("loss_objective") * float("nan"))
         return out
 
-    monkeypatch.setattr(RLlibClipPPOLoss, "forward", poisoned)
+    monkeypatch.setattr(RLlibClipPPOLoss, "part_losses", poisoned)
     with pytest.raises(FloatingPointError, match="non-finite PPO loss"):
         train(make_cfg(*TINY, "total_env_steps=800"), tmp_path, resume_overrides=["total_env_steps=800"])
     assert checkpoint.read_bytes() == good
@@ -275,16 +276,16 @@ def test_a_non_finite_sgd_step_undoes_the_whole_update(monkeypatch):
     learner.update(batch.clone())  # a healthy update first, so Adam has moments to keep
     before = {k: v.clone() for k, v in learner.state_dict()["actor"].items()}
     steps_before = [s["step"].clone() for s in learner.optimizer.state.values()]
-    original, calls = RLlibClipPPOLoss.forward, []
+    original, calls = RLlibClipPPOLoss.part_losses, []
 
-    def poisoned_third_step(self, td):
-        out = original(self, td)
+    def poisoned_third_step(self, td, parts=PARTS):
+        out = original(self, td, parts)
         calls.append(1)
         if len(calls) == 3:
             out.set("loss_critic", out.get("loss_critic") * float("inf"))
         return out
 
-    monkeypatch.setattr(RLlibClipPPOLoss, "forward", poisoned_third_step)
+    monkeypatch.setattr(RLlibClipPPOLoss, "part_losses", poisoned_third_step)
     with pytest.raises(FloatingPointError, match=r"group 'predator' at SGD step 2 .*loss_critic=inf"):
         learner.update(batch.clone())
     for key, value in learner.state_dict()["actor"].items():

@@ -3,6 +3,7 @@ _target_: marl_sp.ppo.PPOSettings
 name: ppo_fast
 frames_per_batch: 1000      # env steps per iteration (x75 agent transitions on map 45)
 rollout_fragment: 125       # steps per world per iteration: 8 worlds
+num_worlds: null            # null: one fragment per world per iteration
 num_epochs: 4
 minibatch_size: 2048        # agent transitions; 4096 took 1.6x the env steps to 1,000 hits (docs/speed.md)
 lr: 1.0e-3

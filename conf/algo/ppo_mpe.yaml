@@ -4,6 +4,7 @@ _target_: marl_sp.ppo.PPOSettings
 name: ppo_mpe
 frames_per_batch: 1000      # env steps per iteration
 rollout_fragment: 50        # two 25-step episodes per world: 20 worlds
+num_worlds: null            # null: one fragment per world per iteration
 num_epochs: 4
 minibatch_size: 500         # agent transitions; <= the one-agent group's 1,000 per iteration
 lr: 1.0e-3

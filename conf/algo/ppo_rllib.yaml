@@ -2,7 +2,9 @@
 _target_: marl_sp.ppo.PPOSettings
 name: ppo_rllib
 frames_per_batch: 4000      # train_batch_size, in env steps: every agent's transition counts (300k on map 45)
-rollout_fragment: 200       # sample_batch_size / rollout_fragment_length: 20 worlds
+rollout_fragment: 200       # sample_batch_size / rollout_fragment_length: GAE bootstraps every 200 steps
+num_worlds: null            # null: one fragment per world (20 worlds). RLlib's layout: a few long-running
+                            # worlds, each giving several fragments in a row (e.g. 2: 2,000 steps each)
 num_epochs: 30              # num_sgd_iter
 minibatch_size: 128         # sgd_minibatch_size, agent transitions
 lr: 5.0e-5
