@@ -6,8 +6,9 @@ and its critic's descents. At the paper's minibatch of 128 one SGD stream barely
 is many small operations, each too short to split across threads), so on a CPU the updates run as several
 streams at once: ``plan`` splits them into units (a group, or one part of a separable group) and deals the
 units to one worker per thread, heaviest first, so that the workers' loads come out even (on Adversarial
-Pursuit: the prey's actor and the predators' actor in one worker, both critics in the other). This process
-is the first worker; a process forked for each other worker runs its units one after another.
+Pursuit with ``ppo_rllib``: the prey's actor and the predators' critic in one worker, the other two parts
+in the other). This process is the first worker; a process forked for each other worker runs its units
+one after another.
 
 Every group's values and advantages are computed first, here, with all the threads. (This process keeps one
 thread per worker until all are done: taking threads back when a child finishes would make the thread
@@ -52,13 +53,18 @@ class Unit:
     load: float
 
 
+#: Each part's share of a group's SGD step (measured on map 45: the actor's, with its two distributions and
+#: the KL term, 2.4 s of an epoch's 4.3 s for the predators at minibatch 128 on one thread).
+PART_SHARE = {"actor": 0.55, "critic": 0.45}
+
+
 def plan(learners: Mapping[str, GroupLearner], workers: int) -> list[list[Unit]]:
     """The units dealt to at most ``workers`` workers, each unit to the least loaded so far, heaviest first
-    (loads in agent transitions: each part of a group counts half of it). The first worker's is heaviest."""
+    (loads in agent transitions, a part's in its ``PART_SHARE`` of them). The first worker's is heaviest."""
     units = []
     for group, learner in learners.items():
         if learner.separable and workers > 1:
-            units += [Unit(group, (part,), learner.n_agents / 2) for part in PARTS]
+            units += [Unit(group, (part,), learner.n_agents * PART_SHARE[part]) for part in PARTS]
         else:
             units.append(Unit(group, PARTS, float(learner.n_agents)))
     dealt: list[list[Unit]] = [[] for _ in range(min(workers, len(units)))]

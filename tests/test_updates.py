@@ -127,8 +127,9 @@ def test_the_plan_splits_separable_groups_into_their_parts_and_evens_the_workers
     assert sorted((u.group, u.parts) for u in here + child) == [
         (g, (p,)) for g in ("predator", "prey") for p in PARTS
     ], "every part of every group once"
-    assert sum(u.load for u in here) == sum(u.load for u in child) == 7.5  # half of the 5 + 10 agents
-    assert {u.group for u in here} == {u.group for u in child}, "each group's parts in different workers"
+    loads = [sum(u.load for u in worker) for worker in (here, child)]
+    assert loads[0] >= loads[1] > 0.9 * loads[0], "the heavier worker here, the two within 10%"
+    assert [(u.group, u.parts) for u in here] == [("prey", ("actor",)), ("predator", ("critic",))]
     # joint gradient clipping couples a group's parts: whole groups, the larger one in this process
     here, child = plan(pursuit_learners(max_grad_norm=0.5)[0], workers=2)
     assert [(u.group, u.parts) for u in here] == [("prey", PARTS)] and [u.group for u in child] == [
