@@ -7,7 +7,9 @@ LOCK := requirements.lock
 EXTRAS := dev,ray
 REPRO_DIR ?= outputs/cpu_repro
 PILOT_DIR ?= outputs/role_pilot
+RLLIB_DIR ?= outputs/rllib_cpu
 DEVICE ?= cpu
+SELFPLAY ?= none
 # TORCH=cpu installs torch from PyTorch's CPU wheel index (no CUDA libraries); the default is the plain
 # package index's build, which carries CUDA on Linux.
 TORCH ?= default
@@ -15,7 +17,7 @@ TORCH_CPU_INDEX := https://download.pytorch.org/whl/cpu
 # pip prefers 2.13.0+cpu there over the plain 2.13.0: a local label sorts above the bare version.
 TORCH_FLAGS := $(if $(filter cpu,$(TORCH)),--extra-index-url $(TORCH_CPU_INDEX),)
 
-.PHONY: help install lock check-lock run test test-slow test-all bench lint format pilot reproduce clean
+.PHONY: help install lock check-lock run test test-slow test-all bench lint format pilot rllib reproduce clean
 
 help:  ## this list
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F ':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
@@ -77,6 +79,11 @@ pilot: install  ## the role pilot: baseline and max-reward per role, one seed, i
 		| xargs -P 2 -L 1 sh -c 'mkdir -p $(PILOT_DIR) && $(PY) -m marl_sp.train experiment=role_pilot \
 			hydra.run.dir=$(PILOT_DIR)/$$0 "$$@" > $(PILOT_DIR)/$$0.log 2>&1'
 	$(PY) -m marl_sp.report $(PILOT_DIR) --out $(PILOT_DIR)/report
+
+# The paper's own PPO settings at CPU scale (about 32 minutes on 2 cores); run again after a kill: it resumes.
+rllib: install  ## ppo_rllib on map 45 for 40k env steps, baseline (SELFPLAY=max_reward for self-play)
+	$(PY) -m marl_sp.train experiment=rllib_cpu selfplay=$(SELFPLAY) hydra.run.dir=$(RLLIB_DIR)/$(SELFPLAY)
+	$(PY) -m marl_sp.report $(RLLIB_DIR) --out $(RLLIB_DIR)/report
 
 # The paper's comparison scaled to ~40 minutes on 2 cores, its report and cross-play, into docs/results.
 reproduce: install  ## the paper's comparison at CPU scale, into docs/results
