@@ -23,6 +23,7 @@ from omegaconf import OmegaConf
 from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from marl_sp import evidence
 from marl_sp.config import build, check_targets
 from marl_sp.envs import MAGENT_ENVS
 from marl_sp.envs.stats import EpisodeStats
@@ -127,7 +128,75 @@ def ratings(results: list[dict], setup: CrossPlay) -> dict[str, dict[str, tuple[
     return out
 
 
-def write_outputs(results: list[dict], rated: dict, setup: CrossPlay, out: Path) -> list[Path]:
+def by_group(results: list[dict], setup: CrossPlay, groups: dict[str, str]) -> list[dict]:
+    """Cross-play by group of runs (a scheme, or a scheme and role): each trained policy's mean ranking
+    score against every trained opponent, then per group the IQM over its runs with a bootstrap 95% CI,
+    and the probability that a run of one group does better than a run of another, with its CI.
+
+    ``groups`` maps a trained policy's name to its run's group; references are left out on both sides,
+    so every policy is scored against the same opponents. "Better" is a higher score for the row side and
+    a lower one for the column side. A row per (side, group), then a row per (side, group, other group).
+    """
+    ranking = f"{setup.scores[0][0]}_mean"
+    rows = []
+    for side, other, sign in ((setup.sides[0], setup.sides[1], 1.0), (setup.sides[1], setup.sides[0], -1.0)):
+        scores: dict[str, list[float]] = {}
+        for name in dict.fromkeys(r[side] for r in results if r[side] in groups):
+            faced = [r[ranking] for r in results if r[side] == name and r[other] in groups]
+            scores.setdefault(groups[name], []).append(float(np.mean(faced)))
+        for group, values in scores.items():
+            est = evidence.iqm(values)
+            rows.append(
+                dict(
+                    side=side, group=group, runs=len(values), iqm=est.point, ci_low=est.low, ci_high=est.high
+                )
+            )
+        for x, y in ((x, y) for x in scores for y in scores if x != y):
+            p = evidence.probability_of_improvement(
+                [sign * v for v in scores[x]], [sign * v for v in scores[y]]
+            )
+            rows.append(
+                dict(
+                    side=side,
+                    group=x,
+                    versus=y,
+                    runs=len(scores[x]),
+                    probability_of_improvement=p.point,
+                    ci_low=p.low,
+                    ci_high=p.high,
+                )
+            )
+    return rows
+
+
+def _by_group_lines(rows: list[dict], setup: CrossPlay) -> list[str]:
+    title = setup.scores[0][2]
+    lines = [
+        f"## By group: {title.lower()} against every trained opponent",
+        "",
+        "Per trained policy, its mean over the trained policies of the other side (references left out);",
+        "per group, the IQM over its runs [95% stratified-bootstrap CI], and P(X better than Y): the",
+        f"probability that a run of X beats a run of Y (more for the {setup.sides[0]}, fewer for the "
+        f"{setup.sides[1]}) [95% CI].",
+        "",
+        "| side | group | runs | IQM [95% CI] |",
+        "|---|---|---:|---:|",
+    ]
+    for r in (r for r in rows if "versus" not in r):
+        lines.append(
+            f"| {r['side']} | {r['group']} | {r['runs']} | "
+            f"{evidence.Interval(r['iqm'], r['ci_low'], r['ci_high'])} |"
+        )
+    lines += ["", "| side | X | Y | P(X better than Y) [95% CI] |", "|---|---|---|---:|"]
+    for r in (r for r in rows if "versus" in r):
+        p = evidence.Interval(r["probability_of_improvement"], r["ci_low"], r["ci_high"])
+        lines.append(f"| {r['side']} | {r['group']} | {r['versus']} | {p} |")
+    return lines + [""]
+
+
+def write_outputs(
+    results: list[dict], rated: dict, setup: CrossPlay, out: Path, groups: dict[str, str] | None = None
+) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     fields = [k for k in results[0] if not k.startswith("per_episode_")]
     with (out / "crossplay.csv").open("w", newline="") as f:
@@ -160,6 +229,14 @@ def write_outputs(results: list[dict], rated: dict, setup: CrossPlay, out: Path)
             ]
             lines.append(f"| {p} | " + " | ".join(values) + " |")
         lines.append("")
+    grouped = by_group(results, setup, groups or {})
+    if grouped:
+        lines += _by_group_lines(grouped, setup)
+        fields = ["side", "group", "versus", "runs", "iqm", "probability_of_improvement", "ci_low", "ci_high"]
+        with (out / "crossplay_groups.csv").open("w", newline="") as f:
+            writer = csv.DictWriter(f, fields)
+            writer.writeheader()
+            writer.writerows(grouped)
     lines += ["## OpenSkill ratings (ordinal = mu - 3 sigma)", ""]
     for side, table in rated.items():
         lines += [f"| {side} | mu | sigma | ordinal |", "|---|---:|---:|---:|"]
@@ -168,7 +245,8 @@ def write_outputs(results: list[dict], rated: dict, setup: CrossPlay, out: Path)
         lines.append("")
     (out / "crossplay.md").write_text("\n".join(lines))
     heatmap(rows, columns, cell, setup, out / "crossplay.png")
-    return [out / n for n in ("crossplay.csv", "ratings.csv", "crossplay.md", "crossplay.png")]
+    names = ("crossplay.csv", "ratings.csv", "crossplay.md", "crossplay.png")
+    return [out / n for n in names] + ([out / "crossplay_groups.csv"] if grouped else [])
 
 
 def heatmap(rows: list[str], columns: list[str], cell: dict, setup: CrossPlay, path: Path) -> None:
@@ -308,7 +386,8 @@ def main(argv: list[str] | None = None) -> list[Path]:
         env, rows, columns, task=task, setup=setup, episodes_per_world=args.episodes, seed=args.seed
     )
     out = args.out or Path(args.runs[0]) / "evaluation"
-    written = write_outputs(results, ratings(results, setup), setup, out)
+    groups = {run.name: run.group for run in runs}
+    written = write_outputs(results, ratings(results, setup), setup, out, groups)
     if args.gif:
         chosen = (
             {g: next(iter(setup.references[g].values())) for g in setup.groups}

@@ -104,10 +104,15 @@ def iqm(scores: Any, reps: int = REPS, seed: int = SEED) -> Interval:
 
 def probability_of_improvement(x: Any, y: Any, reps: int = REPS, seed: int = SEED) -> Interval:
     """P(X > Y) + P(X = Y) / 2 for a run X of one group and a run Y of the other (the Mann-Whitney
-    statistic), with its CI from resampling each group's runs independently; NaN if a group has none."""
+    statistic), with its CI from resampling each group's runs independently; NaN if a group has none.
+
+    The pair is resampled in one canonical order, so P(Y > X) is exactly ``flipped(P(X > Y))``, CI
+    included, and a report quotes one interval for a comparison whichever way round it asks."""
     a, b = _column(x), _column(y)
     if not a.size or not b.size:
         return NAN_INTERVAL
+    if _canonical(b) < _canonical(a):
+        return flipped(probability_of_improvement(y, x, reps, seed))
     with seeded(seed):
         point, ci = rly.get_interval_estimates(
             {"p": [a, b]},
@@ -116,6 +121,11 @@ def probability_of_improvement(x: Any, y: Any, reps: int = REPS, seed: int = SEE
             confidence_interval_size=CONFIDENCE,
         )
     return Interval(float(point["p"][0]), float(ci["p"][0, 0]), float(ci["p"][1, 0]))
+
+
+def _canonical(scores: np.ndarray) -> tuple[int, list[float]]:
+    """A total order on score columns (runs, then values), to resample a pair the same way round."""
+    return scores.shape[0], scores[:, 0].tolist()
 
 
 def _poi(x: np.ndarray, y: np.ndarray) -> float:

@@ -126,7 +126,14 @@ def test_cross_play_diagonal_equals_each_runs_own_match(tmp_path):
         ]
     )
     names = {p.name for p in written}
-    assert names == {"crossplay.csv", "ratings.csv", "crossplay.md", "crossplay.png", "episode.gif"}
+    assert names == {
+        "crossplay.csv",
+        "crossplay_groups.csv",
+        "ratings.csv",
+        "crossplay.md",
+        "crossplay.png",
+        "episode.gif",
+    }
     table = list(csv.DictReader((tmp_path / "eval" / "crossplay.csv").open()))
     assert len(table) == 4 * 3  # (2 runs + greedy + random predators) x (2 runs + random prey)
     greedy = [float(r["hits_mean"]) for r in table if r["predators"] == "greedy (scripted)"]

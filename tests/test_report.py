@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
+from marl_sp import evidence
 from marl_sp.report import default_thresholds, load_runs, main, summarize
 
 ITERATIONS = 20
@@ -325,6 +326,13 @@ def test_claims_summary_and_comparisons(tmp_path: Path, shapes: dict, seeds: int
         p, low, high = (float(c[k]) for k in ("probability_of_improvement", "ci_low", "ci_high"))
         assert 0 <= low <= p <= high <= 1
         assert p + float(pairs[y, x, stat]["probability_of_improvement"]) == pytest.approx(1)
+    # The claims quote the very interval comparisons.csv holds for the same pair, read either way round.
+    claim = (out / "summary.md").read_text().split("| max-reward > naive > baseline")[1].split("\n")[0]
+    if seeds == 5:
+        row = pairs["naive", "baseline (none)", "final"]
+        keys = ("probability_of_improvement", "ci_low", "ci_high")
+        quoted = evidence.Interval(*(float(row[k]) for k in keys))
+        assert f"P(naive > baseline) = {quoted}" in claim, (claim, quoted)
     if seeds == 5 and shapes is PAPER:  # 5 seeds that never overlap: P = 1 with CI [1, 1]
         assert float(pairs["max_reward", "naive", "final"]["ci_low"]) == 1.0
 
@@ -332,6 +340,38 @@ def test_claims_summary_and_comparisons(tmp_path: Path, shapes: dict, seeds: int
         main([str(sweep), "--out", str(tmp_path / "again"), "--reps", "100"])
         for name in ("comparisons.csv", "summary.csv"):
             assert (tmp_path / "again" / name).read_text() == (out / name).read_text()
+
+
+def test_probability_of_improvement_is_one_interval_read_both_ways() -> None:
+    """P(Y > X) is 1 - P(X > Y) on the same resamples: the CI mirrors exactly, in either call order."""
+    x, y = [3.0, 1.0, 4.0, 1.5, 5.0], [2.0, 6.0, 0.5, 3.5, 2.5, 4.5]
+    xy = evidence.probability_of_improvement(x, y, reps=500)
+    yx = evidence.probability_of_improvement(y, x, reps=500)
+    assert (yx.point, yx.low, yx.high) == pytest.approx((1 - xy.point, 1 - xy.high, 1 - xy.low))
+    assert xy.low < xy.point < xy.high  # a real interval, not a degenerate one that mirrors trivially
+
+
+def test_crossplay_by_group_scores_each_side_against_trained_opponents_only() -> None:
+    from marl_sp.envs.tasks import CrossPlay
+    from marl_sp.evaluate import by_group
+
+    setup = CrossPlay(("predator", "prey"), ("predators", "prey"), (("hits", "predator/hits", "Hits"),))
+    names = {f"{g} s{i}": g for g in ("a", "b") for i in range(3)}
+    # a's predators out-hit b's by 100 against every trained prey; b's prey concede 50 fewer than a's;
+    # the reference column, if it counted, would put b's predators first
+    hits = {name: (200 if g == "a" else 100) + i for i, (name, g) in enumerate(names.items())}
+    conceded = {name: (0 if g == "a" else -50) for name, g in names.items()}
+    results = [
+        {"predators": p, "prey": q, "hits_mean": float(hits[p] + conceded[q])} for p in names for q in names
+    ] + [{"predators": p, "prey": "random", "hits_mean": 5000.0 - hits[p]} for p in names]
+    rows = {(r["side"], r["group"], r.get("versus")): r for r in by_group(results, setup, names)}
+    assert len(rows) == 2 * (2 + 2)
+    a_own = [hits[n] - 25 for n in names if names[n] == "a"]  # the mean of +0 and -50 over the prey
+    assert rows["predators", "a", None]["iqm"] == pytest.approx(statistics.mean(a_own))
+    assert rows["predators", "a", "b"]["probability_of_improvement"] == 1.0
+    assert rows["prey", "b", "a"]["probability_of_improvement"] == 1.0  # fewer hits conceded is better
+    assert rows["prey", "b", "a"]["ci_low"] == 1.0 and rows["predators", "b", "a"]["ci_high"] == 0.0
+    assert by_group(results, setup, {}) == []  # no trained runs named: nothing to group
 
 
 def test_gate_csv_counts_match_the_menagerie_logs(tmp_path: Path) -> None:
