@@ -85,7 +85,8 @@ rllib: install  ## ppo_rllib on map 45 for 40k env steps, baseline (SELFPLAY=max
 	$(PY) -m marl_sp.train experiment=rllib_cpu selfplay=$(SELFPLAY) hydra.run.dir=$(RLLIB_DIR)/$(SELFPLAY)
 	$(PY) -m marl_sp.report $(RLLIB_DIR) --out $(RLLIB_DIR)/report
 
-# The paper's comparison scaled to ~40 minutes on 2 cores, its report and cross-play, into docs/results.
+# The paper's comparison at CPU scale (about 2.4 hours on 2 cores), its report and cross-play, into docs/results;
+# run again after a kill: it finishes the stopped jobs and skips the complete ones.
 reproduce: install  ## the paper's comparison at CPU scale, into docs/results
 	$(PY) -m marl_sp.train -m experiment=cpu_repro hydra.sweep.dir=$(REPRO_DIR)
 	$(PY) -m marl_sp.report $(REPRO_DIR) --out docs/results

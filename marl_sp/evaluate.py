@@ -4,8 +4,9 @@ Cross-play without learning: every run's policy of one group against every run's
 and against fixed references (uniform random play, and whatever scripted players the env's task has),
 over the same seeded episodes for every pair. Which two groups meet, what is tabulated and what ranks
 them is the env's task's (``marl_sp.envs.tasks``). Writes a matrix of each score (mean and 95% confidence
-interval), OpenSkill ratings of both groups' policies, a heatmap of the first score, and optionally an
-episode rendered to GIF. Reward curves say how a run did against its own opponents; this says which
+interval), the first score by group of runs (IQM over runs and probability of improvement, with CIs),
+OpenSkill ratings of both groups' policies, a heatmap of the first score, and optionally an episode
+rendered to GIF. Reward curves say how a run did against its own opponents; this says which
 policy is better against everyone's.
 """
 
@@ -128,6 +129,11 @@ def ratings(results: list[dict], setup: CrossPlay) -> dict[str, dict[str, tuple[
     return out
 
 
+#: the columns of crossplay_groups.csv: a group's IQM row leaves versus and the probability empty, a
+#: comparison row the IQM
+GROUP_FIELDS = ("side", "group", "versus", "runs", "iqm", "probability_of_improvement", "ci_low", "ci_high")
+
+
 def by_group(results: list[dict], setup: CrossPlay, groups: dict[str, str]) -> list[dict]:
     """Cross-play by group of runs (a scheme, or a scheme and role): each trained policy's mean ranking
     score against every trained opponent, then per group the IQM over its runs with a bootstrap 95% CI,
@@ -232,9 +238,8 @@ def write_outputs(
     grouped = by_group(results, setup, groups or {})
     if grouped:
         lines += _by_group_lines(grouped, setup)
-        fields = ["side", "group", "versus", "runs", "iqm", "probability_of_improvement", "ci_low", "ci_high"]
         with (out / "crossplay_groups.csv").open("w", newline="") as f:
-            writer = csv.DictWriter(f, fields)
+            writer = csv.DictWriter(f, GROUP_FIELDS)
             writer.writeheader()
             writer.writerows(grouped)
     lines += ["## OpenSkill ratings (ordinal = mu - 3 sigma)", ""]
