@@ -6,8 +6,8 @@ class or function its ``_target_`` names (``PPOSettings``, ``MLP``, the roles, t
 ``make_env`` and, for MAgent2 envs, the env's own keywords and their defaults); the self-play scheme's
 own keys' from ``SelfPlaySettings``. Ranges are checked by the classes themselves when they are built
 (their ``__post_init__``/``__init__``) and here for what no class owns. A stored configuration (a
-checkpoint's, on resume and in evaluate) is data: ``check_targets`` allows only ``_target_``s among this
-project's own classes, so nothing it names runs.
+checkpoint's, on resume and in evaluate) is data: ``check_targets`` allows only the ``_target_``s named in
+``TARGETS``, so nothing else it names runs.
 """
 
 from __future__ import annotations
@@ -22,9 +22,32 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-#: Where a ``_target_`` may point: the project's own classes, and its env factory.
-TARGET_PREFIX = "marl_sp."
-TARGET_FUNCTIONS = ("marl_sp.envs.make_env",)
+#: What a ``_target_`` may name: the classes conf/ and users configure, and the env factory, each as conf/
+#: spells it and defined in this project. A list, not a prefix: anything reachable under ``marl_sp.``
+#: (``marl_sp.run.io.FileIO``) would do, and a stored config is someone else's data. A new class that a
+#: config should build is added here.
+TARGETS = (
+    "marl_sp.envs.make_env",
+    "marl_sp.ppo.PPOSettings",
+    "marl_sp.models.MLP",
+    "marl_sp.models.CNN",
+    "marl_sp.loggers.WandbLogger",
+    "marl_sp.selfplay.FIFOGate",
+    "marl_sp.selfplay.MaxRewardGate",
+    "marl_sp.selfplay.RewardMarginGate",
+    "marl_sp.selfplay.UniformSampler",
+    "marl_sp.selfplay.LatestSampler",
+    "marl_sp.selfplay.LatestRatioSampler",
+    "marl_sp.selfplay.DeltaUniformSampler",
+    "marl_sp.selfplay.PFSPSampler",
+    "marl_sp.selfplay.Teammates",
+    "marl_sp.selfplay.Opponents",
+    "marl_sp.selfplay.Restart",
+    "marl_sp.selfplay.Role",  # the role of checkpoints from before roles were classes (upgrade_role_config)
+    "marl_sp.selfplay.BatchReward",
+    "marl_sp.selfplay.SmoothedReward",
+    "marl_sp.selfplay.EvaluationReward",
+)
 #: Hydra's instantiation keys besides ``_target_``; their contents are checked like any other.
 HYDRA_KEYS = ("_args_", "_partial_", "_convert_", "_recursive_")
 DEVICE_TYPES = ("cpu", "cuda")
@@ -211,36 +234,23 @@ def _at_least(key: str, value: Any, low: int, why: str = "") -> None:
 
 
 def check_targets(node: Any, path: str = "") -> None:
-    """Every ``_target_`` in ``node``, at any depth (``_args_`` and nested nodes included), names one of
-    this project's classes or its env factory; anything else is an error naming the key."""
+    """Every ``_target_`` in ``node``, at any depth (``_args_`` and nested nodes included), is one of
+    ``TARGETS``; anything else is an error naming the key, the value and the allowed names."""
     if OmegaConf.is_config(node):
         node = OmegaConf.to_container(node, resolve=False)
     if isinstance(node, dict):
         target = node.get("_target_")
-        if target is not None and not _allowed_target(target):
+        if target is not None and target not in TARGETS:  # by name: nothing is imported to decide
             key = f"{path}._target_" if path else "_target_"
             raise ValueError(
-                f"{key}={target!r}: only this project's classes ({TARGET_PREFIX}...) and "
-                f"{list(TARGET_FUNCTIONS)} may be built from a configuration"
+                f"{key}={target!r}: only this project's classes and env factory listed in "
+                f"marl_sp.config.TARGETS may be built from a configuration: {list(TARGETS)}"
             )
         for key, value in node.items():
             check_targets(value, f"{path}.{key}" if path else str(key))
     elif isinstance(node, list):
         for i, value in enumerate(node):
             check_targets(value, f"{path}[{i}]")
-
-
-def _allowed_target(target: Any) -> bool:
-    if not isinstance(target, str) or not target.startswith(TARGET_PREFIX):
-        return False
-    if target in TARGET_FUNCTIONS:
-        return True
-    from hydra.utils import get_object
-
-    try:
-        return inspect.isclass(get_object(target))  # imports only this project's own modules
-    except Exception:
-        return False
 
 
 def _target(node: Any) -> Any:

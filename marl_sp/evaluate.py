@@ -13,7 +13,6 @@ policy is better against everyone's.
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 import sys
 from pathlib import Path
@@ -30,7 +29,17 @@ from marl_sp.envs import MAGENT_ENVS
 from marl_sp.envs.stats import EpisodeStats
 from marl_sp.envs.tasks import CrossPlay, Task, make_task
 from marl_sp.ppo import make_actor
-from marl_sp.run import RunDir, find_runs, load_checkpoint, usable_runs
+from marl_sp.run import (
+    RunDir,
+    csv_lines,
+    find_runs,
+    inside,
+    load_checkpoint,
+    markdown_text,
+    output_root,
+    usable_runs,
+    write_text,
+)
 
 
 @torch.no_grad()
@@ -190,31 +199,40 @@ def _by_group_lines(rows: list[dict], setup: CrossPlay) -> list[str]:
     ]
     for r in (r for r in rows if "versus" not in r):
         lines.append(
-            f"| {r['side']} | {r['group']} | {r['runs']} | "
+            f"| {r['side']} | {markdown_text(r['group'])} | {r['runs']} | "
             f"{evidence.Interval(r['iqm'], r['ci_low'], r['ci_high'])} |"
         )
     lines += ["", "| side | X | Y | P(X better than Y) [95% CI] |", "|---|---|---|---:|"]
     for r in (r for r in rows if "versus" in r):
         p = evidence.Interval(r["probability_of_improvement"], r["ci_low"], r["ci_high"])
-        lines.append(f"| {r['side']} | {r['group']} | {r['versus']} | {p} |")
+        lines.append(f"| {r['side']} | {markdown_text(r['group'])} | {markdown_text(r['versus'])} | {p} |")
     return lines + [""]
 
 
 def write_outputs(
-    results: list[dict], rated: dict, setup: CrossPlay, out: Path, groups: dict[str, str] | None = None
+    results: list[dict],
+    rated: dict,
+    setup: CrossPlay,
+    out: Path,
+    groups: dict[str, str] | None = None,
+    root: Path | None = None,
 ) -> list[Path]:
-    out.mkdir(parents=True, exist_ok=True)
+    """crossplay.csv, ratings.csv, crossplay.md (names from the runs escaped: ``markdown_text``),
+    crossplay_groups.csv and crossplay.png in ``out``; ``root``: the run dir ``out`` lies in, which no
+    link may lead them out of (``marl_sp.run.inside``)."""
+
+    def output(name: str) -> Path:
+        return inside(root, out / name)
+
+    inside(root, out).mkdir(parents=True, exist_ok=True)
     fields = [k for k in results[0] if not k.startswith("per_episode_")]
-    with (out / "crossplay.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fields)
-        writer.writeheader()
-        writer.writerows({k: r[k] for k in fields} for r in results)
-    with (out / "ratings.csv").open("w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["side", "policy", "mu", "sigma", "ordinal"])
-        for side, table in rated.items():
-            for name, (mu, sigma) in sorted(table.items(), key=lambda kv: -(kv[1][0] - 3 * kv[1][1])):
-                writer.writerow([side, name, mu, sigma, mu - 3 * sigma])
+    write_text(output("crossplay.csv"), csv_lines([fields, *[[r[k] for k in fields] for r in results]]))
+    ranked = [
+        [side, name, mu, sigma, mu - 3 * sigma]
+        for side, table in rated.items()
+        for name, (mu, sigma) in sorted(table.items(), key=lambda kv: -(kv[1][0] - 3 * kv[1][1]))
+    ]
+    write_text(output("ratings.csv"), csv_lines([["side", "policy", "mu", "sigma", "ordinal"], *ranked]))
     row_side, column_side = setup.sides
     rows = list(dict.fromkeys(r[row_side] for r in results))
     columns = list(dict.fromkeys(r[column_side] for r in results))
@@ -227,29 +245,27 @@ def write_outputs(
     ]
     for short, _, title in setup.scores:
         lines += [f"## {title} (mean ± 95% CI; rows: {row_side}, columns: {column_side})", ""]
-        lines += [f"| {row_side} \\ {column_side} | " + " | ".join(columns) + " |"]
+        lines += [f"| {row_side} \\ {column_side} | " + " | ".join(map(markdown_text, columns)) + " |"]
         lines += ["|---" * (len(columns) + 1) + "|"]
         for p in rows:
             values = [
                 f"{cell[p, q][f'{short}_mean']:.1f} ± {cell[p, q][f'{short}_ci95']:.1f}" for q in columns
             ]
-            lines.append(f"| {p} | " + " | ".join(values) + " |")
+            lines.append(f"| {markdown_text(p)} | " + " | ".join(values) + " |")
         lines.append("")
     grouped = by_group(results, setup, groups or {})
     if grouped:
         lines += _by_group_lines(grouped, setup)
-        with (out / "crossplay_groups.csv").open("w", newline="") as f:
-            writer = csv.DictWriter(f, GROUP_FIELDS)
-            writer.writeheader()
-            writer.writerows(grouped)
+        table = [[r.get(k, "") for k in GROUP_FIELDS] for r in grouped]
+        write_text(output("crossplay_groups.csv"), csv_lines([list(GROUP_FIELDS), *table]))
     lines += ["## OpenSkill ratings (ordinal = mu - 3 sigma)", ""]
     for side, table in rated.items():
         lines += [f"| {side} | mu | sigma | ordinal |", "|---|---:|---:|---:|"]
         for name, (mu, sigma) in sorted(table.items(), key=lambda kv: -(kv[1][0] - 3 * kv[1][1])):
-            lines.append(f"| {name} | {mu:.2f} | {sigma:.2f} | {mu - 3 * sigma:.2f} |")
+            lines.append(f"| {markdown_text(name)} | {mu:.2f} | {sigma:.2f} | {mu - 3 * sigma:.2f} |")
         lines.append("")
-    (out / "crossplay.md").write_text("\n".join(lines))
-    heatmap(rows, columns, cell, setup, out / "crossplay.png")
+    write_text(output("crossplay.md"), "\n".join(lines))
+    heatmap(rows, columns, cell, setup, output("crossplay.png"))
     names = ("crossplay.csv", "ratings.csv", "crossplay.md", "crossplay.png")
     return [out / n for n in names] + ([out / "crossplay_groups.csv"] if grouped else [])
 
@@ -359,6 +375,9 @@ def main(argv: list[str] | None = None) -> list[Path]:
         else:
             print(f"warning: {run.path}: no checkpoint to play; left out", file=sys.stderr)
     runs.sort(key=lambda r: r.name)
+    out = args.out or Path(args.runs[0]) / "evaluation"
+    root = output_root(out, args.runs)  # in a run dir given: no link planted there is followed out
+    inside(root, out)  # before the games, not after
     for run in runs:  # a stored config is data: only this project's classes may be built from it
         check_targets(run.config)
     env_cfg = dict(runs[0].config["env"])
@@ -390,16 +409,15 @@ def main(argv: list[str] | None = None) -> list[Path]:
     results = cross_play(
         env, rows, columns, task=task, setup=setup, episodes_per_world=args.episodes, seed=args.seed
     )
-    out = args.out or Path(args.runs[0]) / "evaluation"
     groups = {run.name: run.group for run in runs}
-    written = write_outputs(results, ratings(results, setup), setup, out, groups)
+    written = write_outputs(results, ratings(results, setup), setup, out, groups, root)
     if args.gif:
         chosen = (
             {g: next(iter(setup.references[g].values())) for g in setup.groups}
             if args.gif == "reference"
             else load_policies(args.gif, env)
         )
-        written.append(render_gif(env, chosen, out / "episode.gif"))
+        written.append(render_gif(env, chosen, inside(root, out / "episode.gif")))
     for path in written:
         print(path)
     return written

@@ -2,22 +2,22 @@
 
 from __future__ import annotations
 
-import csv
 import math
 import os
 import warnings
 from pathlib import Path
 from typing import Any
 
-from marl_sp.run import read_csv, write_csv
+from marl_sp.run import append_text, csv_lines, inside, read_csv, write_csv
 
 
 class CSVLogger:
     """One row per iteration in ``metrics.csv``; a column that appears later widens the file in place
-    (through ``marl_sp.run``'s atomic write). ``RunDir.truncate_logs`` cuts it back on resume."""
+    (through ``marl_sp.run``'s atomic write). ``RunDir.truncate_logs`` cuts it back on resume. ``run_dir``:
+    the run dir the file must stay in (``marl_sp.run.inside``)."""
 
-    def __init__(self, path: str | os.PathLike) -> None:
-        self.path = Path(path)
+    def __init__(self, path: str | os.PathLike, run_dir: str | os.PathLike | None = None) -> None:
+        self.path, self.run_dir = Path(path), run_dir
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.columns: list[str] = read_csv(self.path)[0]
 
@@ -26,11 +26,8 @@ class CSVLogger:
         if new:
             _, rows, _ = read_csv(self.path)
             self.columns += new
-            write_csv(self.path, self.columns, [r + [""] * len(new) for r in rows])
-        with self.path.open("a", newline="") as f:
-            csv.writer(f).writerow([_fmt(row.get(k)) for k in self.columns])
-            f.flush()
-            os.fsync(f.fileno())
+            write_csv(self.path, self.columns, [r + [""] * len(new) for r in rows], self.run_dir)
+        append_text(self.path, csv_lines([[_fmt(row.get(k)) for k in self.columns]]), self.run_dir)
 
     def close(self) -> None:
         pass
@@ -64,6 +61,7 @@ class WandbLogger:
         init_timeout: float = 30.0,
         resume_id: str | None = None,
     ) -> None:
+        inside(run_dir, Path(run_dir) / "wandb")  # wandb writes there
         import wandb
 
         if mode not in ("offline", "online", "disabled"):

@@ -14,7 +14,6 @@ and ``gate.png``. The statistics and the verdict rules are in ``marl_sp.evidence
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 import warnings
 from functools import reduce
@@ -28,7 +27,20 @@ from matplotlib.ticker import FuncFormatter
 
 from marl_sp import evidence
 from marl_sp.envs.tasks import REWARD, Metric, known_metrics, make_task
-from marl_sp.run import Run, RunDir, assign_labels, find_runs, read_jsonl, selfplay_sizes, usable_runs
+from marl_sp.run import (
+    Run,
+    RunDir,
+    assign_labels,
+    csv_lines,
+    find_runs,
+    inside,
+    markdown_text,
+    output_root,
+    read_jsonl,
+    selfplay_sizes,
+    usable_runs,
+    write_text,
+)
 
 STEPS_LABEL = "environment steps (all worlds)"
 ENDED = "episodes_this_iteration"  # episodes that ended in a row's iteration
@@ -588,7 +600,7 @@ def _ci(point: float, low: float, high: float) -> str:
 
 
 def _distinct(runs: list[Run], key: str) -> str:
-    return ", ".join(sorted({str(_get(r.config, key)) for r in runs}))
+    return markdown_text(", ".join(sorted({str(_get(r.config, key)) for r in runs})))
 
 
 def markdown_summary(
@@ -605,13 +617,15 @@ def markdown_summary(
     min_seeds: int = evidence.MIN_SEEDS,
 ) -> str:
     """summary.md: a header, the runs left out and why, the definitions, the paper's claims with their
-    verdicts, one table per metric, the comparisons of the claims' metric, and the gate's activity."""
+    verdicts, one table per metric, the comparisons of the claims' metric, and the gate's activity. Text
+    from the run dirs (names, paths, errors) is escaped (``markdown_text``): it cannot start a line."""
     lines = [
-        f"# Sweep summary: `{sweep_dir}`",
+        f"# Sweep summary: `{markdown_text(sweep_dir)}`",
         "",
         f"- runs: {len(runs)} in {len(groups_of(runs))} groups",
         *[
-            f"- left out: `{r.path}`: {r.detail}" + (" (torn metrics.csv)" if r.torn else "")
+            f"- left out: `{markdown_text(r.path)}`: {markdown_text(r.detail)}"
+            + (" (torn metrics.csv)" if r.torn else "")
             for r in left_out or []
         ],
         f"- env: {_distinct(runs, 'env.name')}",
@@ -646,7 +660,9 @@ def _claims_section(claims: list[evidence.Claim], metric: str, runs: list[Run], 
         "",
         f"## The paper's claims, on `{metric}`",
         "",
-        "Groups read: " + ", ".join(f"{s} = `{g}`" for s, g in used.items()) + ". "
+        "Groups read: "
+        + ", ".join(f"{markdown_text(s)} = `{markdown_text(g)}`" for s, g in used.items())
+        + ". "
         "P(A > B): probability of improvement (a random run of A beats one of B; ties half) with its 95% "
         "CI; R: IQM over seeds of the fraction of its gain a run kept at the end (of its curve smoothed "
         "over 10% of its values), with its 95% CI; collapses: R's CI high < 0.5; keeps its gain: R's CI "
@@ -671,7 +687,9 @@ def _comparisons_table(rows: list[dict[str, Any]], metric: str, order: list[str]
     ]
     for c in rows:
         ci = _ci(c["probability_of_improvement"], c["ci_low"], c["ci_high"])
-        out.append(f"| {c['scheme_x']} | {c['scheme_y']} | {c['statistic']} | {ci} |")
+        out.append(
+            f"| {markdown_text(c['scheme_x'])} | {markdown_text(c['scheme_y'])} | {c['statistic']} | {ci} |"
+        )
     return out
 
 
@@ -690,7 +708,8 @@ def _gate_table(rows: list[dict[str, Any]]) -> list[str]:
         first = r["first_reject_env_steps"]
         first_text = "never" if r["first_reject_iteration"] is None else f"{first:,.0f}"
         out.append(
-            f"| {r['run']} | {r['policy_group']} | {r['candidates']} | {r['admits']} | {r['rejects']} "
+            f"| {markdown_text(r['run'])} | {markdown_text(r['policy_group'])} | {r['candidates']} "
+            f"| {r['admits']} | {r['rejects']} "
             f"| {r['evictions']} | {first_text} |"
         )
     return out
@@ -713,7 +732,7 @@ def _metric_table(rows: list[dict[str, Any]], metric: str) -> list[str]:
         steps = r["steps_to_threshold_mean"]
         reached = "–" if r["reached"] is None else f"{r['reached']}/{r['seeds']}"
         out.append(
-            f"| {r['label']} | {r['seeds']} | {_pm(r['final_mean'], r['final_std'])} "
+            f"| {markdown_text(r['label'])} | {r['seeds']} | {_pm(r['final_mean'], r['final_std'])} "
             f"| {_ci(r['iqm'], r['iqm_ci_low'], r['iqm_ci_high'])} "
             f"| {_ci(r['auc_iqm'], r['auc_iqm_ci_low'], r['auc_iqm_ci_high'])} "
             f"| {_pm(r['best_mean'], r['best_std'])} | {'–' if math.isnan(steps) else f'{steps:,.0f}'} "
@@ -726,11 +745,9 @@ def _metric_table(rows: list[dict[str, Any]], metric: str) -> list[str]:
 def write_csv(rows: list[dict[str, Any]], path: Path, fields: list[str] | None = None) -> Path:
     """A table (summary.csv, comparisons.csv, gate.csv), NaN and None as empty cells (as metrics.csv
     writes them); ``fields`` name the columns of an empty one."""
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, list(rows[0]) if rows else fields or ["label", "metric"])
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: "" if _missing(v) else v for k, v in row.items()})
+    columns = list(rows[0]) if rows else fields or ["label", "metric"]
+    table = [["" if _missing(row.get(k)) else row.get(k) for k in columns] for row in rows]
+    write_text(path, csv_lines([columns, *table]))
     return path
 
 
@@ -786,29 +803,34 @@ def main(argv: list[str] | None = None) -> list[Path]:
     }
     runs = load_runs(args.sweep_dir, args.include_incomplete)
     out = args.out if args.out is not None else args.sweep_dir / "report"
-    out.mkdir(parents=True, exist_ok=True)
+    root = output_root(out, [args.sweep_dir])  # in the sweep dir: no link planted there is followed out
+
+    def output(name: str) -> Path:
+        return inside(root, out / name)
+
+    inside(root, out).mkdir(parents=True, exist_ok=True)
     reps, seed, metric = args.reps, args.bootstrap_seed, args.claims_metric
     rows = summarize(runs, thresholds, reps, seed)
-    written = [plot_fig2(runs, out / "fig2.png"), plot_fig3(runs, out / "fig3.png")]
+    written = [plot_fig2(runs, output("fig2.png")), plot_fig3(runs, output("fig3.png"))]
     if len(selfplay_sizes(runs)) > 1:
-        written.append(plot_menagerie_size(runs, out / "menagerie_size.png"))
-    written.append(plot_profiles(runs, out / "profiles.png", reps, seed))
+        written.append(plot_menagerie_size(runs, output("menagerie_size.png")))
+    written.append(plot_profiles(runs, output("profiles.png"), reps, seed))
     compared = comparisons(runs, metric, reps, seed)
     claims = paper_claims(runs, metric, reps, seed, args.min_seeds)
     gate = gate_rows(runs)
     if gate:
-        written.append(plot_gate(runs, gate, out / "gate.png"))
+        written.append(plot_gate(runs, gate, output("gate.png")))
     used = {r.path for r in runs}
     left_out = [r for r in find_runs([args.sweep_dir], max_depth=MAX_DEPTH) if r.path not in used]
-    md = markdown_summary(
+    summary = markdown_summary(
         runs, rows, args.sweep_dir, left_out, claims, compared, gate, metric, reps, seed, args.min_seeds
     )
-    (out / "summary.md").write_text(md)
+    write_text(output("summary.md"), summary)
     written += [
-        out / "summary.md",
-        write_csv(rows, out / "summary.csv"),
-        write_csv(compared, out / "comparisons.csv", COMPARISON_FIELDS),
-        write_csv(gate, out / "gate.csv", list(GATE_FIELDS)),
+        output("summary.md"),
+        write_csv(rows, output("summary.csv")),
+        write_csv(compared, output("comparisons.csv"), COMPARISON_FIELDS),
+        write_csv(gate, output("gate.csv"), list(GATE_FIELDS)),
     ]
     for path in written:
         print(path)

@@ -9,6 +9,8 @@ it", "who may write it", "how far did it get" and "what of it can be trusted":
   killed writer left (``.*.tmp``).
 - ``atomic_path`` is the one way anything here is written: into a temporary name next to the target,
   flushed, then renamed over it, so a kill at any moment leaves the old version or the new one.
+- a run dir may come from someone else: every write or delete in it (``inside``) first follows the links
+  on the way and refuses a path that leaves the run dir, so a link planted there writes nothing outside.
 - ``RunDir.truncate_logs`` cuts every log (``metrics.csv``, ``menagerie.jsonl``) back to a checkpoint's
   iteration and drops lines torn by a kill, so a resumed run neither loses nor repeats an entry.
 - checkpoints hold plain data only and load with ``torch.load(weights_only=True)``; a file that does not
@@ -57,19 +59,44 @@ class CheckpointError(RuntimeError):
     """A checkpoint file that cannot be read as one."""
 
 
+class LinkLeavesRunDir(PermissionError):
+    """A path in a run dir that a link leads out of it: nothing is written or deleted through it."""
+
+
 # ---------------------------------------------------------------- writing safely
 
 
+def inside(root: str | os.PathLike | None, path: str | os.PathLike) -> Path:
+    """``path``, checked to stay in the run dir ``root`` once every link on the way is followed (a
+    dangling one too); None: no run dir, nothing to check. A run dir received from someone else may hold
+    links planted to make a write or a delete land outside it."""
+    path = Path(path)
+    if root is None:
+        return path
+    try:
+        real = path.resolve()
+        leaves = not real.is_relative_to(Path(root).resolve())
+    except (OSError, RuntimeError):  # a loop of links
+        real, leaves = "a loop of links", True
+    if leaves:
+        raise LinkLeavesRunDir(
+            f"{path} leads through a link leaving the run dir {root} (to {real}): nothing is written or "
+            "deleted through it; remove the link"
+        )
+    return path
+
+
 @contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike, root: str | os.PathLike | None = None) -> Iterator[Path]:
     """A temporary path next to ``path`` to write a file or a folder at; renamed over ``path`` on success.
 
     The temporary is flushed to disk before the rename, so after a crash a file ``path`` is either its
     old content or the new one; a failed write leaves ``path`` as it was and removes the temporary. A
     folder cannot be renamed over another: an old one is removed first (only the menagerie replaces
-    folders, and only the void ones of a run killed after its checkpoint).
+    folders, and only the void ones of a run killed after its checkpoint). ``root``: the run dir
+    ``path`` must stay in (``inside``).
     """
-    path = Path(path)
+    path = inside(root, path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}{TMP_SUFFIX}")
     try:
@@ -81,23 +108,54 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             finally:
                 os.close(fd)
         if path.is_dir():
-            shutil.rmtree(path)
+            delete(path, root)
         os.replace(tmp, path)
     except BaseException:
-        _remove(tmp)
+        delete(tmp)
         raise
 
 
-def _remove(path: Path) -> None:
-    if path.is_dir():
+def delete(path: str | os.PathLike, root: str | os.PathLike | None = None) -> None:
+    """Remove a file, a link (never what it leads to) or a folder, if there is one; ``root``: the run dir
+    ``path`` must stay in (``inside``)."""
+    path = inside(root, path)
+    if path.is_dir() and not path.is_symlink():
         shutil.rmtree(path, ignore_errors=True)
     else:
         path.unlink(missing_ok=True)
 
 
-def write_text(path: str | os.PathLike, text: str) -> None:
-    with atomic_path(path) as tmp:
+def output_root(out: str | os.PathLike, sources: list[str | os.PathLike]) -> Path | None:
+    """The run or sweep dir among ``sources`` (what report or evaluate read) that the output folder ``out``
+    lies in, which its files must stay in (``inside``); None for a folder elsewhere, the user's own."""
+    out = Path(os.path.abspath(out))
+    return next((Path(s) for s in sources if out.is_relative_to(os.path.abspath(s))), None)
+
+
+#: Characters that Markdown or HTML read as markup: backslash-escaped where text from a run dir enters it.
+MARKDOWN_SPECIAL = "\\`*[]<>|&"
+
+
+def markdown_text(value: Any) -> str:
+    """``value`` as text for one line (or table cell) of Markdown: text from a run dir (a config's names, a
+    path, an error) cannot end the line or the cell, nor start a link, HTML or a code span."""
+    text = "".join(c if c.isprintable() else " " for c in str(value))  # line breaks, controls
+    return "".join("\\" + c if c in MARKDOWN_SPECIAL else c for c in text)
+
+
+def write_text(path: str | os.PathLike, text: str, root: str | os.PathLike | None = None) -> None:
+    with atomic_path(path, root) as tmp:
         tmp.write_text(text)
+
+
+def append_text(path: str | os.PathLike, text: str, root: str | os.PathLike | None = None) -> None:
+    """Append ``text`` to a log, flushed to disk; ``root``: the run dir it must stay in (``inside``)."""
+    path = inside(root, path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a", newline="") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
 
 
 # ---------------------------------------------------------------- logs
@@ -122,12 +180,16 @@ def read_csv(path: str | os.PathLike) -> tuple[list[str], list[list[str]], bool]
     return header, whole, torn or len(whole) < len(body)
 
 
-def write_csv(path: str | os.PathLike, header: list[str], rows: list[list[Any]]) -> None:
+def write_csv(
+    path: str | os.PathLike, header: list[str], rows: list[list[Any]], root: str | os.PathLike | None = None
+) -> None:
+    write_text(path, csv_lines([header, *rows]), root)
+
+
+def csv_lines(rows: list[list[Any]]) -> str:
     buffer = io.StringIO()
-    writer = csv.writer(buffer)
-    writer.writerow(header)
-    writer.writerows(rows)
-    write_text(path, buffer.getvalue())
+    csv.writer(buffer).writerows(rows)
+    return buffer.getvalue()
 
 
 def read_jsonl(path: str | os.PathLike) -> tuple[list[dict[str, Any]], bool]:
@@ -146,11 +208,10 @@ def read_jsonl(path: str | os.PathLike) -> tuple[list[dict[str, Any]], bool]:
     return records, torn
 
 
-def append_jsonl(path: str | os.PathLike, record: dict[str, Any]) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("a") as f:
-        f.write(json.dumps(record) + "\n")
+def append_jsonl(
+    path: str | os.PathLike, record: dict[str, Any], root: str | os.PathLike | None = None
+) -> None:
+    append_text(path, json.dumps(record) + "\n", root)
 
 
 # ---------------------------------------------------------------- the run dir
@@ -196,9 +257,13 @@ class RunDir:
     def writing(self) -> Iterator[RunDir]:
         """Hold the run dir's lock while the block writes there; fail at once if another process does.
 
-        The lock file names its holder (pid, host, since when) for the error a second writer gets.
+        The lock file names its holder (pid, host, since when) for the error a second writer gets. A run
+        dir whose own parts are links leaving it is refused before anything is written (``inside``).
         """
         self.path.mkdir(parents=True, exist_ok=True)
+        layout = (self.lock_file, self.status_file, self.metrics, self.menagerie_log, self.checkpoint)
+        for part in (*layout, self.path / "menagerie"):
+            inside(self.path, part)
         lock = FileLock(self.lock_file, timeout=0, preserve_lock_file=True)
         try:
             lock.acquire()
@@ -242,14 +307,14 @@ class RunDir:
         leftovers += list(self.checkpoint.parent.glob(f".{LAST}.*"))
         leftovers += [self.path / "metrics.csv.tmp", self.path / "menagerie.jsonl.tmp"]
         for path in leftovers:
-            _remove(path)
+            delete(path, self.path)
 
     # ------------------------------------------------------------------ status
     def write_status(self, state: str, **fields: Any) -> None:
         if state not in STATES:
             raise ValueError(f"unknown run state {state!r}; choices: {list(STATES)}")
         status = {"state": state, "time": _now(), **fields}
-        write_text(self.status_file, json.dumps(status, indent=1) + "\n")
+        write_text(self.status_file, json.dumps(status, indent=1) + "\n", self.path)
 
     def read_status(self) -> dict[str, Any] | None:
         try:
@@ -267,22 +332,22 @@ class RunDir:
         """
         if iteration is None:
             for log in (self.metrics, self.menagerie_log):
-                log.unlink(missing_ok=True)
+                delete(log, self.path)
             return
         if self.metrics.exists():
             header, rows, _ = read_csv(self.metrics)
             at = header.index("iteration") if "iteration" in header else None
             kept = [r for r in rows if at is not None and _number(r[at]) <= iteration]
-            write_csv(self.metrics, header, kept)
+            write_csv(self.metrics, header, kept, self.path)
         if self.menagerie_log.exists():
             records, _ = read_jsonl(self.menagerie_log)
             kept = [r for r in records if isinstance(r, dict) and _number(r.get("iteration")) <= iteration]
-            write_text(self.menagerie_log, "".join(json.dumps(r) + "\n" for r in kept))
+            write_text(self.menagerie_log, "".join(json.dumps(r) + "\n" for r in kept), self.path)
 
     # ------------------------------------------------------------------ checkpoint
     def save_checkpoint(self, state: dict[str, Any]) -> Path:
         """``torch.save`` of plain data (tensors, numbers, strings, lists, dicts) through ``atomic_path``."""
-        with atomic_path(self.checkpoint) as tmp:
+        with atomic_path(self.checkpoint, self.path) as tmp:
             torch.save(state, tmp)
         return self.checkpoint
 

@@ -110,7 +110,7 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
     counters = {"iteration": 0, "env_steps": 0, "agent_steps": 0, "wall_s": 0.0}
     restore_checkpoint(run, saved, counters, learners, selfplay, recent)
     config = OmegaConf.to_container(cfg, resolve=True)  # what ran, derived values included, as plain data
-    loggers = [CSVLogger(run.metrics)] + _extra_loggers(cfg, config, run.path, saved)
+    loggers = [CSVLogger(run.metrics, run.path)] + _extra_loggers(cfg, config, run.path, saved)
 
     def status(state: str, **fields) -> None:
         # the config too: Hydra rewrites .hydra/ before any lock is taken, even for a writer refused later

@@ -1,7 +1,7 @@
 """Environments: one grouped TorchRL layout over two backends.
 
 ``make_env`` is the one entry point; ``backend="magent"`` is the fast native batch of MAgent2 worlds,
-``backend="pettingzoo"`` any PettingZoo parallel env through TorchRL's own wrapper.
+``backend="pettingzoo"`` any installed PettingZoo parallel env through TorchRL's own wrapper.
 """
 
 from __future__ import annotations
@@ -33,7 +33,8 @@ def make_env(
 
     Args:
         name: a MAgent2 env (``adversarial_pursuit``, ``battle``, ...), a known PettingZoo env
-            (``simple_tag``, ...) or, with ``backend="pettingzoo"``, any PettingZoo module path.
+            (``simple_tag``, ...) or, with ``backend="pettingzoo"``, a module path in an installed package
+            of ``marl_sp.envs.pettingzoo.ENV_PACKAGES`` (never one found in the working directory).
         backend: ``"magent"`` (native, batched; MAgent2 envs only) or ``"pettingzoo"`` (TorchRL's wrapper).
         num_envs: worlds stepped together in this process.
         seed: seed of the first world; the others follow TorchRL's seed chain.

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import functools
 import importlib
+import importlib.util
 import pkgutil
 import re
+import site
 import warnings
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -15,20 +18,46 @@ from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
 from marl_sp.envs.magent import IMMORTAL_ENVS, MAGENT_ENVS, make_magent_parallel_env
 
-#: Non-MAgent PettingZoo envs known by a short name: package and module stem (any module path works too).
+#: Non-MAgent PettingZoo envs known by a short name: package and module stem (module paths work too).
 #: The version suffix is not pinned: packages bump it (mpe2 1.2 renamed ``simple_tag_v3`` to ``_v4``).
 PETTINGZOO_ENVS: dict[str, tuple[str, str]] = {
     "simple_tag": ("mpe2", "simple_tag"),
     "simple_adversary": ("mpe2", "simple_adversary"),
     "simple_spread": ("mpe2", "simple_spread"),
 }
+#: The packages an env may be imported from by module path, and only as installed in site-packages: an
+#: env name is read from stored configs too, and ``python -m`` puts the working directory, where run dirs
+#: live (``outputs/``), first on the import path.
+ENV_PACKAGES = ("pettingzoo", "mpe2", "magent2")
+
+
+def import_env_package(package_name: str | None, name: str):
+    """One of ``ENV_PACKAGES``, imported only if it is found in site-packages; an error naming ``name`` if
+    it is not one of them, or is found elsewhere first (a folder of that name in the working directory)."""
+    if package_name not in ENV_PACKAGES:
+        raise ValueError(
+            f"Unknown env {name!r}; choices: {sorted(MAGENT_ENVS) + sorted(PETTINGZOO_ENVS)} or a module "
+            f"path in an installed package of {list(ENV_PACKAGES)}, e.g. 'pettingzoo.butterfly.pistonball_v6'"
+        )
+    spec = importlib.util.find_spec(package_name)  # where the import would load it from, without running it
+    if spec is None:
+        raise ValueError(f"env {name!r} needs the package {package_name!r}, which is not installed")
+    installed = [Path(p).resolve() for p in [*site.getsitepackages(), site.getusersitepackages()]]
+    origin = Path(spec.origin).resolve() if spec.origin else None  # None: a namespace package, any folder
+    if origin is None or not any(origin.is_relative_to(folder) for folder in installed):
+        raise ValueError(
+            f"env {name!r}: the package {package_name!r} would be imported from "
+            f"{origin or list(spec.submodule_search_locations or [])}, not from site-packages "
+            f"{[str(p) for p in installed]}: it is not imported"
+        )
+    return importlib.import_module(package_name)
 
 
 def resolve_module(name: str) -> str:
     """The module path of a short-named env: the highest ``<stem>_vN`` its installed package provides."""
     package_name, stem = PETTINGZOO_ENVS[name]
     try:
-        package = importlib.import_module(package_name)
+        package = import_env_package(package_name, name)
     except ImportError as err:
         raise ValueError(f"env {name!r} needs the package {package_name!r}: {err}") from err
     modules = [m.name for m in pkgutil.iter_modules(package.__path__)]
@@ -43,16 +72,13 @@ def resolve_module(name: str) -> str:
 
 
 def make_parallel_env(name: str, **env_kwargs: Any):
-    """A PettingZoo parallel env by short name (MAgent2 or MPE) or by module path (``pkg.module_v1``)."""
+    """A PettingZoo parallel env by short name (MAgent2 or MPE) or by module path (``pkg.module_v1``) in
+    an installed package of ``ENV_PACKAGES``."""
     if name in MAGENT_ENVS:
         return make_magent_parallel_env(name, **env_kwargs)
-    module_path = resolve_module(name) if name in PETTINGZOO_ENVS else name
-    if "." not in module_path:
-        raise ValueError(
-            f"Unknown env {name!r}; choices: {sorted(MAGENT_ENVS) + sorted(PETTINGZOO_ENVS)} "
-            "or a PettingZoo module path such as 'pettingzoo.butterfly.pistonball_v6'"
-        )
+    module_path = resolve_module(name) if name in PETTINGZOO_ENVS else str(name)
     try:
+        import_env_package(module_path.split(".")[0] if "." in module_path else None, name)
         module = importlib.import_module(module_path)
     except ImportError as err:
         raise ValueError(

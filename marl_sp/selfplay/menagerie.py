@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 import os
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,7 @@ from typing import Any
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
-from marl_sp.run import atomic_path, read_tensors
+from marl_sp.run import atomic_path, delete, inside, read_tensors
 
 
 @dataclass
@@ -41,15 +40,23 @@ class Snapshot:
 
 
 class Menagerie:
-    """At most ``capacity`` snapshots of one group's policy, oldest first."""
+    """At most ``capacity`` snapshots of one group's policy, oldest first; their folders in ``directory``,
+    which lies in the run dir ``run_dir`` (default: ``directory`` itself), outside of which nothing is
+    written or deleted (``marl_sp.run.inside``)."""
 
-    def __init__(self, capacity: int, directory: str | os.PathLike | None = None) -> None:
+    def __init__(
+        self,
+        capacity: int,
+        directory: str | os.PathLike | None = None,
+        run_dir: str | os.PathLike | None = None,
+    ) -> None:
         if not isinstance(capacity, int) or capacity < 1:
             raise ValueError(
                 f"selfplay.size (the menagerie's capacity) must be an integer >= 1, got {capacity!r}"
             )
         self.capacity = capacity
         self.directory = Path(directory) if directory is not None else None
+        self.run_dir = run_dir if run_dir is not None else self.directory
         self.members: list[Snapshot] = []
         self.next_id = 0
 
@@ -97,7 +104,7 @@ class Menagerie:
     def _write(self, snapshot: Snapshot) -> None:
         # A folder of this id can only be a leftover of a killed run that got past its checkpoint:
         # the resumed run re-creates the id with new parameters, which replace it.
-        with atomic_path(self._folder(snapshot.id)) as tmp:
+        with atomic_path(self._folder(snapshot.id), self.run_dir) as tmp:
             snapshot.params.memmap(tmp)
 
     def read(self, meta: dict[str, Any]) -> Snapshot:
@@ -127,10 +134,10 @@ class Menagerie:
 
     def collect_garbage(self, keep: set[int] | None = None) -> None:
         """Delete snapshot folders that neither the members nor ``keep`` (a checkpoint's) refer to."""
-        if self.directory is None or not self.directory.exists():
+        if self.directory is None or not inside(self.run_dir, self.directory).exists():
             return
         wanted = {m.id for m in self.members} | (keep or set())
         for folder in self.directory.glob("snapshot_*"):
             name = folder.name.removesuffix(".tmp")  # .tmp: left by older versions of this code
             if folder.name.endswith(".tmp") or int(name.split("_")[1]) not in wanted:
-                shutil.rmtree(folder, ignore_errors=True)
+                delete(folder, self.run_dir)

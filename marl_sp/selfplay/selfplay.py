@@ -61,10 +61,11 @@ class SelfPlay:
         context: RewardContext | None = None,
         gate_every: int = 1,
         seed: int = 0,
+        run_dir: str | Path | None = None,
     ) -> None:
         role.check_group(group, n_agents, num_envs)
         self.group, self.actor, self.gate, self.sampler, self.role = group, actor, gate, sampler, role
-        self.menagerie = Menagerie(size, directory)
+        self.menagerie, self.run_dir = Menagerie(size, directory, run_dir), run_dir
         self.num_envs, self.n_agents, self.episode_length = num_envs, n_agents, episode_length
         self.log_path = Path(log_path)
         self.rewards: deque[float] = deque(maxlen=reward_window)  # the batch rewards, for the log
@@ -166,7 +167,7 @@ class SelfPlay:
             "snapshot_reward": None if snapshot is None or math.isnan(snapshot.reward) else snapshot.reward,
             "members": self.menagerie.summary() if members is None else members,
         }
-        append_jsonl(self.log_path, record)
+        append_jsonl(self.log_path, record, self.run_dir)
 
     # ------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
@@ -313,6 +314,7 @@ def make_selfplay(
             context=context,
             gate_every=settings.gate_every,
             seed=seed + 1000 * (i + 1),
+            run_dir=run_dir,
         )
     return out
 
