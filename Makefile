@@ -65,6 +65,27 @@ test-slow: install  ## the slow tests: learning runs, sweeps, kill and resume
 test-all: install  ## every test
 	$(PY) -m pytest
 
+# marl_sp as a library user gets it: the wheel, built offline (the lock's setuptools, no build isolation)
+# from a copy of the sources (no build/ left in the checkout), installed without dependencies into a
+# throw-away venv that sees .venv's packages through a .pth line (so its editable marl_sp is not loaded),
+# then run from a folder outside the checkout: --help, a launcher config, and the smoke preset.
+WHEEL_SOURCES := pyproject.toml README.md LICENSE marl_sp conf
+.PHONY: wheel-test
+PURELIB := import sysconfig; print(sysconfig.get_paths()["purelib"])
+wheel-test: install  ## build the wheel, install it in a throw-away venv, train from outside the checkout
+	@tmp=$$(mktemp -d) && trap 'rm -rf "$$tmp"' EXIT && unset PYTHONPATH && \
+	mkdir "$$tmp/src" && cp -r $(WHEEL_SOURCES) "$$tmp/src" && \
+	$(PIP) wheel -q --no-deps --no-build-isolation -w "$$tmp/dist" "$$tmp/src" && \
+	$(PY) -m venv --without-pip "$$tmp/venv" && \
+	$(PY) -c '$(PURELIB)' > "$$("$$tmp/venv/bin/python" -c '$(PURELIB)')/project-venv.pth" && \
+	$(PIP) --python "$$tmp/venv/bin/python" install -q --no-deps "$$tmp"/dist/marl_sp-*.whl && \
+	cd "$$tmp" && \
+	venv/bin/python -c 'import marl_sp, sys; assert marl_sp.__file__.startswith(sys.prefix)' && \
+	venv/bin/python -m marl_sp.train --help | grep "experiment: .*smoke" > /dev/null && \
+	venv/bin/marl-sp-train hydra/launcher=slurm --cfg hydra | grep SlurmLauncher > /dev/null && \
+	venv/bin/marl-sp-train experiment=smoke hydra.run.dir="$$tmp/run" && test -s run/metrics.csv && \
+	echo "wheel-test: the wheel installs and trains outside the checkout, with the configs it carries"
+
 bench: install  ## speed of the env layer, the learner and the trainer, as ratios to baselines in the same run (DEVICE=cuda)
 	$(PY) benchmarks/bench_env.py
 	$(PY) benchmarks/bench_learner.py --device $(DEVICE)
