@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import math
 import sys
 from pathlib import Path
 
@@ -67,20 +66,14 @@ def load_policies(run_dir: str | Path, env, device: str = "cpu") -> dict:
     return actors
 
 
-def mean_ci(values: list[float]) -> tuple[float, float]:
-    """Mean and the half-width of its normal 95% confidence interval."""
-    x = np.asarray(values, dtype=float)
-    half = 1.96 * x.std(ddof=1) / math.sqrt(len(x)) if len(x) > 1 else math.nan
-    return float(x.mean()), float(half)
-
-
 def cross_play(
     env, rows: dict, columns: dict, *, task: Task, setup: CrossPlay, episodes_per_world: int, seed: int
 ) -> list[dict]:
     """Every row group policy against every column group policy, each pair over the same seeded episodes.
 
-    A result row names the two policies under ``setup.sides``, and has each score's mean and 95% CI
-    (``<score>_mean``, ``<score>_ci95``) and the ranking score's per-episode values (``per_episode_<score>``).
+    A result row names the two policies under ``setup.sides``, and has each score's mean and the half-width
+    of its Student-t 95% CI (``<score>_mean``, ``<score>_ci95``: ``evidence.mean_interval``) and the
+    ranking score's per-episode values (``per_episode_<score>``).
     """
     row_group, column_group = setup.groups
     row_side, column_side = setup.sides
@@ -95,7 +88,8 @@ def cross_play(
             )
             result = {row_side: row_name, column_side: column_name, "episodes": len(records)}
             for short, key, _ in setup.scores:
-                result[f"{short}_mean"], result[f"{short}_ci95"] = mean_ci([r[key] for r in records])
+                score = evidence.mean_interval([r[key] for r in records])
+                result[f"{short}_mean"], result[f"{short}_ci95"] = score.point, score.high - score.point
             result[f"per_episode_{ranking}"] = [r[setup.scores[0][1]] for r in records]
             results.append(result)
     return results

@@ -7,18 +7,22 @@ Every bootstrap is seeded (``seed``) and its number of resamples is a parameter 
 its resamples from NumPy's global generator (its ``random_state`` seeds only arch's, which it does not
 use), so each call here seeds that generator and restores its state afterwards.
 
-Per-run scalars (``run_scalars``), from a run's non-empty values v at env steps s:
+Per-run scalars (``run_scalars``) read a run's per-iteration values (``Curve``: the mean of the episodes
+that ended in each iteration, weighted by their number), never a long moving mean: a statistic whose
+window spans a large part of a run measures the window, not the policy. With w = ``window(n)`` iterations
+(at most ``WINDOW`` = 5% of the run's n iterations) and m the curve smoothed by a centred, episode-weighted
+mean over w iterations:
 
-- ``final``: the last value;
-- ``auc``: the area under the curve divided by the steps it spans, i.e. the time-averaged value
-  (trapezoid rule); a run with one value has that value;
-- on the curve smoothed by a running mean over ``window`` = max(1, ceil(10% of its values)) values,
-  m (first smoothed value m_0, last m_end, best m_max at step s_peak):
-  ``retained`` = (m_end − m_0) / (m_max − m_0), the fraction of its gain the run kept at the end (1 if
-  it ends at its best; when it never rose above its start, 1 if it ends there and 0 otherwise);
-  ``peak_steps`` = s_peak, the env steps at which the smoothed curve is at its best;
-  ``stability`` = −max_t(max_{u≤t} m_u − m_t), minus the largest fall below its running best
-  (0 for a curve that never falls; higher is more stable).
+- ``final``: the mean over the last ``FINAL`` = 10% of the run's episodes;
+- ``auc``: the mean over all its episodes, i.e. the area under its per-episode curve over its length;
+- ``best``: the highest m, reached at ``peak_steps`` env steps;
+- ``retained`` = (end − first) / (best − first), with first and end the means over the first and the last
+  w iterations: the fraction of its gain the run kept at its end (1 if it ends at its best; when it
+  never rose above its start, 1 if it ends there and 0 otherwise);
+- ``stability`` = −max_t(max_{u≤t} m_u − m_t), minus the largest fall below its running best (0 for a
+  curve that never falls; higher is more stable); ``max_drop`` is that fall;
+- ``collapsed``: 1 if the run ended having kept less than ``COLLAPSE_RETAINED`` = 2/3 of its gain, by
+  more than ``COLLAPSE_SIZE`` = a tenth of its best's size (noise on a flat curve is no collapse), else 0.
 """
 
 from __future__ import annotations
@@ -37,15 +41,24 @@ from rliable import metrics as rlm
 REPS = 2000
 SEED = 0
 CONFIDENCE = 0.95
-SMOOTHING = 0.1  # the claims' running-mean window, as a fraction of a run's values
+#: The smoothing window of the per-run statistics, as a fraction of a run's iterations.
+WINDOW = 0.05
+#: ``final`` is the mean over this last fraction of a run's episodes.
+FINAL = 0.10
+#: A run that ends having kept less than this share of its gain collapsed (2/3, not 1/2: hits that halve
+#: over a run's last fifth average, over its last 5%, about half its gain, and 1/2 would miss them) ...
+COLLAPSE_RETAINED = 2 / 3
+#: ... if what it lost is also more than this fraction of its best's size.
+COLLAPSE_SIZE = 0.1
 #: Fewer seeds than this per group and a claim can't be told: a percentile bootstrap of so few runs gives
 #: intervals far too narrow (two groups whose runs do not overlap get P = 1 with CI [1, 1] whatever n).
 MIN_SEEDS = 5
 
 SUPPORTED, CONTRADICTED, CANT_TELL = "supported", "contradicted", "can't tell at this budget"
 VERDICTS = (SUPPORTED, CONTRADICTED, CANT_TELL)
-#: The per-run scalars (``run_scalars``); comparisons use every one of them.
+#: The per-run scalars the comparisons and the claims read (``run_scalars`` has these and more).
 SCALARS = ("final", "auc", "retained", "peak_steps", "stability")
+RUN_STATISTICS = (*SCALARS, "best", "max_drop", "collapsed")
 
 
 @contextmanager
@@ -67,10 +80,17 @@ class Interval:
     low: float
     high: float
 
+    @property
+    def degenerate(self) -> bool:
+        """Every resample gave the same value: with a handful of runs a side, what groups that do not
+        overlap give, not certainty."""
+        return self.low == self.high
+
     def __str__(self) -> str:
         if math.isnan(self.point):
             return "–"
-        return f"{_fmt(self.point)} [{_fmt(self.low)}, {_fmt(self.high)}]"
+        shown = f"{_fmt(self.point)} [{_fmt(self.low)}, {_fmt(self.high)}]"
+        return shown + (" (degenerate)" if self.degenerate else "")
 
 
 def _fmt(x: float) -> str:
@@ -152,33 +172,100 @@ def performance_profile(
 # ---------------------------------------------------------------- per-run scalars
 
 
-def _smoothed(values: np.ndarray) -> np.ndarray:
-    window = max(1, math.ceil(SMOOTHING * len(values)))
-    return np.convolve(values, np.ones(window) / window, mode="valid")
+@dataclass(frozen=True)
+class Curve:
+    """A run's per-iteration values of one metric: at ``steps`` (env steps at each iteration's end) the
+    mean ``values`` of the ``episodes`` that ended in the iteration. Iterations in which no episode ended
+    hold no value and are not in it."""
+
+    steps: np.ndarray
+    values: np.ndarray
+    episodes: np.ndarray
+
+    @classmethod
+    def of(cls, steps: Any, values: Any, episodes: Any = None) -> Curve:
+        """A curve from logged columns: rows with a NaN value or no episode are left out; without an
+        episodes column every row weighs one."""
+        steps, values = np.asarray(steps, dtype=float), np.asarray(values, dtype=float)
+        episodes = np.ones_like(values) if episodes is None else np.asarray(episodes, dtype=float)
+        keep = ~np.isnan(values) & (episodes > 0)
+        return cls(steps[keep], values[keep], episodes[keep])
+
+    def __len__(self) -> int:
+        return len(self.values)
 
 
-def run_scalars(steps: np.ndarray, values: np.ndarray) -> dict[str, float]:
-    """The per-run scalars of the module docstring, from a run's non-empty (steps, values)."""
-    if not values.size:
-        return dict.fromkeys(SCALARS, math.nan)
-    if values.size > 1:
-        auc = float(np.trapezoid(values, steps) / (steps[-1] - steps[0]))
-    else:
-        auc = float(values[0])
-    m = _smoothed(values)
-    window = values.size - m.size + 1
-    first, best, last = m[0], m.max(), m[-1]
+def window(iterations: int) -> int:
+    """The smoothing window, in iterations: ``WINDOW`` of them, at least one."""
+    return max(1, int(WINDOW * iterations))
+
+
+def _weighted_means(curve: Curve, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """The episode-weighted mean of the values of iterations [low, high) for each pair of bounds."""
+    sums = np.concatenate([[0.0], np.cumsum(curve.values * curve.episodes)])
+    counts = np.concatenate([[0.0], np.cumsum(curve.episodes)])
+    return (sums[high] - sums[low]) / (counts[high] - counts[low])
+
+
+def smoothed(curve: Curve) -> np.ndarray:
+    """The curve's centred, episode-weighted mean over ``window`` iterations (fewer at its two ends)."""
+    n, w = len(curve), window(len(curve))
+    before = (w - 1) // 2
+    at = np.arange(n)
+    return _weighted_means(curve, np.maximum(at - before, 0), np.minimum(at - before + w, n))
+
+
+def final(curve: Curve) -> float:
+    """The mean over the last ``FINAL`` of the curve's episodes (an iteration counted in part where the
+    share ends inside it)."""
+    share = FINAL * curve.episodes.sum()
+    later = np.concatenate([np.cumsum(curve.episodes[::-1])[:-1][::-1], [0.0]])  # episodes after each
+    weights = np.clip(share - later, 0.0, curve.episodes)
+    return float(np.sum(weights * curve.values) / np.sum(weights))
+
+
+def steps_to(curve: Curve, threshold: float) -> float:
+    """The first env steps at which the smoothed curve reaches ``threshold``; NaN if it never does."""
+    hit = np.nonzero(smoothed(curve) >= threshold)[0]
+    return float(curve.steps[hit[0]]) if hit.size else math.nan
+
+
+def run_scalars(curve: Curve) -> dict[str, float]:
+    """The per-run statistics of the module docstring (``RUN_STATISTICS``), NaN for an empty curve."""
+    n = len(curve)
+    if not n:
+        return dict.fromkeys(RUN_STATISTICS, math.nan)
+    m, w = smoothed(curve), window(n)
+    first, end = _weighted_means(curve, np.array([0, n - w]), np.array([w, n]))
+    best = float(m.max())
     if best > first:
-        retained = float((last - first) / (best - first))
+        retained = float((end - first) / (best - first))
     else:
-        retained = 1.0 if last == first else 0.0
+        retained = 1.0 if end == first else 0.0
+    drop = float(np.max(np.maximum.accumulate(m) - m))
+    collapsed = retained < COLLAPSE_RETAINED and best - end > COLLAPSE_SIZE * abs(best)
     return {
-        "final": float(values[-1]),
-        "auc": auc,
+        "final": final(curve),
+        "auc": float(np.sum(curve.values * curve.episodes) / curve.episodes.sum()),
         "retained": retained,
-        "peak_steps": float(steps[window - 1 + int(np.argmax(m))]),
-        "stability": -float(np.max(np.maximum.accumulate(m) - m)),
+        "peak_steps": float(curve.steps[int(np.argmax(m))]),
+        "stability": -drop,
+        "best": best,
+        "max_drop": drop,
+        "collapsed": float(collapsed),
     }
+
+
+def mean_interval(values: Any) -> Interval:
+    """The mean of a few values (a policy's score over seeded episodes) with its Student-t 95% CI; the
+    interval is NaN with fewer than two values."""
+    from scipy import stats
+
+    x = np.asarray(values, dtype=float)
+    if x.size < 2:
+        return Interval(float(x.mean()) if x.size else math.nan, math.nan, math.nan)
+    half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
+    return Interval(float(x.mean()), float(x.mean()) - half, float(x.mean()) + half)
 
 
 # ---------------------------------------------------------------- the paper's claims
@@ -190,6 +277,7 @@ class Claim:
     verdict: str
     evidence: str  # the numbers behind the verdict
     rule: str  # the rule applied
+    intervals: int = 0  # how many 95% intervals the verdict reads (each may exclude its bound by chance)
 
 
 def _better(p: Interval) -> bool:
@@ -201,11 +289,11 @@ def _worse(p: Interval) -> bool:
 
 
 def _collapses(r: Interval) -> bool:
-    return r.high < 0.5
+    return r.high < COLLAPSE_RETAINED
 
 
 def _keeps(r: Interval) -> bool:
-    return r.low > 0.5
+    return r.low > COLLAPSE_RETAINED
 
 
 def claims(
@@ -222,8 +310,8 @@ def claims(
 
     With P(A > B) the probability of improvement on a scalar and R a group's IQM of ``retained``, each
     with its 95% CI [low, high]: "A beats B" when P's low > 0.5, "B beats A" when P's high < 0.5; a group
-    "collapses" when R's high < 0.5 and "keeps its gain" when R's low > 0.5. A claim whose groups are not
-    all in the sweep, or have fewer than ``min_seeds`` runs, can't be told.
+    "collapses" when R's high < 2/3 (``COLLAPSE_RETAINED``) and "keeps its gain" when R's low > 2/3. A
+    claim whose groups are not all in the sweep, or have fewer than ``min_seeds`` runs, can't be told.
     """
 
     def poi(a: str, b: str, key: str) -> Interval:
@@ -262,17 +350,18 @@ def claims(
             if _worse(mn) or _worse(nb)
             else CANT_TELL
         )
-        out.append(Claim(text, verdict, f"P(max-reward > naive) = {mn}; P(naive > baseline) = {nb}", rule))
+        evidence = f"P(max-reward > naive) = {mn}; P(naive > baseline) = {nb}"
+        out.append(Claim(text, verdict, evidence, rule, intervals=2))
 
     # 2. the baseline collapses
     text = "the baseline collapses"
-    rule = "supported: the baseline's R has CI high < 0.5; contradicted: CI low > 0.5"
+    rule = "supported: the baseline's R has CI high < 2/3; contradicted: CI low > 2/3"
     if lack := missing("baseline"):
         out.append(Claim(text, CANT_TELL, lack, rule))
     else:
         rb = retained(baseline)
         verdict = SUPPORTED if _collapses(rb) else CONTRADICTED if _keeps(rb) else CANT_TELL
-        out.append(Claim(text, verdict, f"baseline R = {rb}", rule))
+        out.append(Claim(text, verdict, f"baseline R = {rb}", rule, intervals=1))
 
     # 3. naive collapses later than the baseline
     text = "naive collapses later than the baseline"
@@ -293,20 +382,20 @@ def claims(
         else:
             verdict = CANT_TELL
         evidence = f"naive R = {rn}; baseline R = {rb}; P(naive peaks later) = {later}"
-        out.append(Claim(text, verdict, evidence, rule))
+        out.append(Claim(text, verdict, evidence, rule, intervals=3))
 
     # 4. max-reward never collapses
     text = "max-reward never collapses"
-    rule = "supported: max-reward's R has CI low > 0.5 and every run's retained ≥ 0.5; "
-    rule += "contradicted: CI high < 0.5"
+    rule = "supported: max-reward's R has CI low > 2/3 and no run collapsed; contradicted: CI high < 2/3"
     if lack := missing("max-reward"):
         out.append(Claim(text, CANT_TELL, lack, rule))
     else:
         rm = retained(max_reward)
-        lost = sum(r < 0.5 for r in scalars[max_reward]["retained"])
-        n = len(scalars[max_reward]["retained"])
+        lost = int(sum(scalars[max_reward]["collapsed"]))
+        n = len(scalars[max_reward]["collapsed"])
         verdict = SUPPORTED if _keeps(rm) and not lost else CONTRADICTED if _collapses(rm) else CANT_TELL
-        out.append(Claim(text, verdict, f"max-reward R = {rm}; runs with retained < 0.5: {lost}/{n}", rule))
+        evidence = f"max-reward R = {rm}; runs that collapsed: {lost}/{n}"
+        out.append(Claim(text, verdict, evidence, rule, intervals=1))
 
     # 5. max-reward is the most stable
     text = "max-reward is the most stable"
@@ -323,5 +412,5 @@ def claims(
         ok = all(_better(p) for p in ps.values())
         verdict = SUPPORTED if ok else CONTRADICTED if any(_worse(p) for p in ps.values()) else CANT_TELL
         evidence = "; ".join(f"P(max-reward more stable than {n}) = {p}" for n, p in ps.items())
-        out.append(Claim(text, verdict, evidence, rule))
+        out.append(Claim(text, verdict, evidence, rule, intervals=len(ps)))
     return out

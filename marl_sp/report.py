@@ -81,36 +81,37 @@ def groups_of(runs: list[Run]) -> dict[str, list[Run]]:
 # ---------------------------------------------------------------- statistics
 
 
-def valid(run: Run, metric: str) -> tuple[np.ndarray, np.ndarray]:
-    """(env_steps, values) of a metric where it is not NaN; empty arrays when the run lacks it."""
-    if metric not in run.metrics:
-        return np.array([]), np.array([])
-    values = episode_values(run, metric)
-    keep = ~np.isnan(values)
-    return run.env_steps[keep], values[keep]
+def iteration_column(run: Run, metric: str) -> str | None:
+    """The column holding a metric's per-iteration values: ``<metric>_iter`` (the episodes that ended in
+    each iteration), or the metric's own column in logs without one; None if the run lacks the metric."""
+    for column in (f"{metric}_iter", metric):
+        if column in run.metrics:
+            return column
+    return None
 
 
-def episode_values(run: Run, metric: str) -> np.ndarray:
-    """An episode statistic's values, NaN in rows where no episode ended: such a row repeats the last
-    smoothed value and would draw flat steps. (Runs without the ``episodes_this_iteration`` column keep
-    every row.)"""
-    values = run.metrics[metric].astype(float, copy=True)
-    ended = run.metrics.get(ENDED)
-    if ended is not None:
-        values[~(ended > 0)] = np.nan
-    return values
+def curve(run: Run, metric: str) -> evidence.Curve:
+    """A run's per-iteration values of a metric, weighted by the episodes behind each (empty if the run
+    lacks the metric); every statistic and figure of the report reads these."""
+    column = iteration_column(run, metric)
+    if column is None:
+        return evidence.Curve.of([], [])
+    return evidence.Curve.of(run.env_steps, run.metrics[column], run.metrics.get(ENDED))
 
 
 def has_metric(run: Run, metric: str) -> bool:
-    return valid(run, metric)[1].size > 0
+    return len(curve(run, metric)) > 0
 
 
 def aligned(runs: list[Run], metric: str) -> tuple[np.ndarray, np.ndarray]:
-    """(steps, values[run, step]) on the env_steps all runs share (the common prefix when lengths differ)."""
-    steps = reduce(np.intersect1d, [r.env_steps for r in runs])
-    # dict lookup: the last row wins if a step repeats
-    rows = [dict(zip(r.env_steps.tolist(), episode_values(r, metric).tolist(), strict=True)) for r in runs]
-    return steps, np.array([[row[s] for s in steps.tolist()] for row in rows])
+    """(steps, values[run, step]): each run's smoothed curve (``evidence.smoothed``) on the env steps any
+    run has a value at, NaN where a run has none."""
+    curves = [curve(r, metric) for r in runs]
+    steps = reduce(np.union1d, [c.steps for c in curves])
+    values = np.full((len(runs), len(steps)), np.nan)
+    for i, c in enumerate(curves):
+        values[i, np.searchsorted(steps, c.steps)] = evidence.smoothed(c)
+    return steps, values
 
 
 def nan_mean_std(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -119,24 +120,6 @@ def nan_mean_std(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN steps before the first episode ends
         return np.nanmean(values, axis=0), np.nanstd(values, axis=0, ddof=1)
-
-
-def steps_to(steps: np.ndarray, values: np.ndarray, threshold: float) -> float:
-    """The first env_steps at which the value reaches the threshold; NaN if it never does."""
-    hit = np.nonzero(values >= threshold)[0]
-    return float(steps[hit[0]]) if hit.size else math.nan
-
-
-def max_drop(values: np.ndarray) -> float:
-    """The largest fall below the running best: max over t of (max of values[:t+1]) - values[t]."""
-    return float(np.max(np.maximum.accumulate(values) - values))
-
-
-def collapsed(values: np.ndarray) -> bool:
-    """The run ended having lost more than half of what it gained, and at least a tenth of its best's size:
-    final < best - 0.5 (best - first) and best - final > 0.1 |best| (noise on a flat curve is no collapse)."""
-    first, best, final = values[0], values.max(), values[-1]
-    return bool(final < best - 0.5 * (best - first) and best - final > 0.1 * abs(best))
 
 
 def _mean_std(xs: list[float]) -> tuple[float, float]:
@@ -154,35 +137,36 @@ def summarize_metric(
     reps: int = evidence.REPS,
     seed: int = evidence.SEED,
 ) -> dict[str, Any]:
-    """One summary row: a metric over the seeds of one trial group."""
-    series = [valid(r, metric) for r in runs]
-    scalars = [evidence.run_scalars(s, v) for s, v in series]
+    """One summary row: a metric over the seeds of one trial group (statistics: ``evidence.run_scalars``)."""
+    curves = [curve(r, metric) for r in runs]
+    scalars = [evidence.run_scalars(c) for c in curves]
+
+    def spread(key: str) -> tuple[float, float]:
+        return _mean_std([x[key] for x in scalars])
+
     final_iqm = evidence.iqm([x["final"] for x in scalars], reps, seed)
     auc_iqm = evidence.iqm([x["auc"] for x in scalars], reps, seed)
-    final = _mean_std([float(v[-1]) for _, v in series])
-    best = _mean_std([float(v.max()) for _, v in series])
-    drop = _mean_std([max_drop(v) for _, v in series])
-    hits = [] if threshold is None else [steps_to(s, v, threshold) for s, v in series]
+    hits = [] if threshold is None else [evidence.steps_to(c, threshold) for c in curves]
     hits = [x for x in hits if not math.isnan(x)]
     return {
         "label": label,
         "metric": metric,
-        "seeds": len(series),
-        "final_mean": final[0],
-        "final_std": final[1],
-        "best_mean": best[0],
-        "best_std": best[1],
+        "seeds": len(curves),
+        "final_mean": spread("final")[0],
+        "final_std": spread("final")[1],
+        "best_mean": spread("best")[0],
+        "best_std": spread("best")[1],
         "threshold": threshold,
         "reached": None if threshold is None else len(hits),
         "steps_to_threshold_mean": _mean_std(hits)[0],
-        "max_drop_mean": drop[0],
-        "max_drop_std": drop[1],
-        "collapsed": sum(collapsed(v) for _, v in series),
+        "max_drop_mean": spread("max_drop")[0],
+        "max_drop_std": spread("max_drop")[1],
+        "collapsed": int(sum(x["collapsed"] for x in scalars)),
         "iqm": final_iqm.point,  # of the final value
         "iqm_ci_low": final_iqm.low,
         "iqm_ci_high": final_iqm.high,
-        "auc_mean": _mean_std([x["auc"] for x in scalars])[0],
-        "auc_std": _mean_std([x["auc"] for x in scalars])[1],
+        "auc_mean": spread("auc")[0],
+        "auc_std": spread("auc")[1],
         "auc_iqm": auc_iqm.point,
         "auc_iqm_ci_low": auc_iqm.low,
         "auc_iqm_ci_high": auc_iqm.high,
@@ -215,9 +199,9 @@ def scalars_of(runs: list[Run], metric: str) -> dict[str, dict[str, list[float]]
     have the metric."""
     out: dict[str, dict[str, list[float]]] = {}
     for group, members in groups_of(runs).items():
-        per_run = [evidence.run_scalars(*valid(r, metric)) for r in members if has_metric(r, metric)]
+        per_run = [evidence.run_scalars(curve(r, metric)) for r in members if has_metric(r, metric)]
         if per_run:
-            out[group] = {k: [x[k] for x in per_run] for k in evidence.SCALARS}
+            out[group] = {k: [x[k] for x in per_run] for k in evidence.RUN_STATISTICS}
     return out
 
 
@@ -382,8 +366,17 @@ def _style(ax: Any, title: str, ylabel: str) -> None:
     _thousands(ax.yaxis)
 
 
+def plot_iterations(ax: Any, runs: list[Run], metric: str, color: Any) -> None:
+    """Every run's per-iteration values, thin and light: the data under a mean curve."""
+    for r in runs:
+        c = curve(r, metric)
+        ax.plot(c.steps, c.values, color=color, lw=0.6, alpha=0.25, zorder=1)
+
+
 def plot_band(ax: Any, runs: list[Run], metric: str, style: dict[str, Any], label: str) -> None:
-    """Mean over runs, thick, with a ±1 std band; a marker at every point where episodes ended."""
+    """Mean over runs of their smoothed curves, thick, with a ±1 std band, over every run's per-iteration
+    values, light; a marker at every twelfth of the points."""
+    plot_iterations(ax, runs, metric, style["color"])
     steps, values = aligned(runs, metric)
     mean, std = nan_mean_std(values)
     keep = ~np.isnan(mean)
@@ -422,7 +415,11 @@ def plot_fig2(runs: list[Run], path: Path) -> Path:
                 plot_band(ax, having, metric.key, styles[g], f"{g}, n={len(having)} seeds")
         _style(ax, metric.title, metric.ylabel)
         ax.legend(fontsize=8)
-    fig.suptitle("Mean over seeds, shaded ±1 sample std (ddof=1)", fontsize=9)
+    fig.suptitle(
+        f"Mean over seeds of each run's curve smoothed over {evidence.WINDOW:.0%} of its iterations, shaded "
+        "±1 sample std (ddof=1); light: every run's per-iteration values",
+        fontsize=9,
+    )
     fig.savefig(path, dpi=120)
     return path
 
@@ -438,11 +435,11 @@ def plot_fig3(runs: list[Run], path: Path, metric: str = REWARD) -> Path:
     fig = Figure(figsize=(5 * ncols, 3.8 * nrows), layout="constrained")
     axes = fig.subplots(nrows, ncols, sharey=True, squeeze=False).ravel()
     for i, (ax, (g, members)) in enumerate(zip(axes, groups.items(), strict=False)):
-        for r in members:  # each trial dark and thin over the band, the mean bold in the group's colour
-            steps, values = valid(r, metric)
-            ax.plot(steps, values, color="0.25", lw=0.9, alpha=0.8, zorder=2)
+        for r in members:  # each trial's smoothed curve dark and thin over the band, the mean bold
+            c = curve(r, metric)
+            ax.plot(c.steps, evidence.smoothed(c), color="0.25", lw=0.9, alpha=0.8, zorder=2)
         plot_band(ax, members, metric, styles[g], "mean ± std")
-        ax.plot([], [], color="0.25", lw=0.9, alpha=0.8, label=f"trials (n={len(members)})")
+        ax.plot([], [], color="0.25", lw=0.9, alpha=0.8, label=f"trials, smoothed (n={len(members)})")
         _style(ax, g, shown.ylabel)
         # axis labels on the outer panels only; x ticks stay on all, as a last row may be short
         ax.set_ylabel(shown.ylabel if i % ncols == 0 else "")
@@ -450,7 +447,11 @@ def plot_fig3(runs: list[Run], path: Path, metric: str = REWARD) -> Path:
         ax.legend(fontsize=8)
     for ax in axes[len(groups) :]:
         ax.set_visible(False)
-    fig.suptitle(f"{shown.title or shown.ylabel}: every trial", fontsize=11)
+    fig.suptitle(
+        f"{shown.title or shown.ylabel}: every trial, smoothed over {evidence.WINDOW:.0%} of its iterations "
+        "(light: per iteration)",
+        fontsize=11,
+    )
     fig.savefig(path, dpi=120)
     return path
 
@@ -466,12 +467,14 @@ def plot_menagerie_size(runs: list[Run], path: Path, metric: str = REWARD) -> Pa
         by_size: dict[int, list[float]] = {}
         for r in selfplay:
             if r.label == label:
-                by_size.setdefault(r.size, []).append(float(valid(r, metric)[1][-1]))
+                by_size.setdefault(r.size, []).append(evidence.final(curve(r, metric)))
         sizes = sorted(by_size)
         spread = [_mean_std(by_size[s]) for s in sizes]
         means, stds = zip(*spread, strict=True)
         ax.errorbar(sizes, means, yerr=stds, capsize=4, label=label, **styles[label])
-    baseline = [float(valid(r, metric)[1][-1]) for r in runs if r.scheme == "none" and has_metric(r, metric)]
+    baseline = [
+        evidence.final(curve(r, metric)) for r in runs if r.scheme == "none" and has_metric(r, metric)
+    ]
     if baseline:
         mean, std = _mean_std(baseline)
         ax.axhline(mean, color="gray", ls="--", label=f"baseline (none), n={len(baseline)}")
@@ -618,15 +621,21 @@ def markdown_summary(
         f"- algo: {_distinct(runs, 'algo.name')}",
         "- mean ± std over seeds; std is the sample std (ddof=1), – with one seed",
         f"- IQM: interquartile mean over seeds, [95% CI] from a stratified bootstrap of {reps} resamples "
-        f"(seed {seed}; Agarwal et al. 2021, `rliable`); AUC: area under the curve over the env steps "
-        "it spans divided by them, i.e. the run's time-averaged value",
-        "- final: each run's last non-empty value; best: its maximum over the run",
-        "- steps to threshold: first env_steps at which the value ≥ threshold, mean over the runs that "
-        "reached it, with how many did",
-        "- max drop: per run, the largest fall below its running best, max_t(max_{s≤t} v_s − v_t)",
-        "- collapsed: runs whose final value < best − 0.5 (best − first value) "
-        "and best − final > 0.1 |best|, "
-        "i.e. that lost more than half of what they had gained, by more than a tenth of their best",
+        f"(seed {seed}; Agarwal et al. 2021, `rliable`); an interval marked (degenerate) is one every "
+        "resample agreed on: with a handful of runs a side, what groups that do not overlap give, not "
+        "certainty",
+        *_sources(runs),
+        f"- smoothed: a centred mean over {evidence.WINDOW:.0%} of a run's iterations, weighted by their "
+        "episodes (the figures' curves; best, steps to threshold, max drop and collapse read it)",
+        f"- final: the mean over the last {evidence.FINAL:.0%} of each run's episodes; AUC: the mean over "
+        "all of them (the area under the per-episode curve over its length); best: the smoothed maximum",
+        "- steps to threshold: first env_steps at which the smoothed value ≥ threshold, mean over the runs "
+        "that reached it, with how many did",
+        "- max drop: per run, the largest fall of the smoothed curve m below its running best, "
+        "max_t(max_{s≤t} m_s − m_t)",
+        f"- collapsed: runs that ended (the mean of their last {evidence.WINDOW:.0%} of iterations) having "
+        f"kept less than {evidence.COLLAPSE_RETAINED:.2g} of their gain over their first "
+        f"{evidence.WINDOW:.0%}, by more than {evidence.COLLAPSE_SIZE:g} of their best's size",
     ]
     if claims is not None:
         lines += _claims_section(claims, claims_metric, runs, min_seeds)
@@ -648,15 +657,37 @@ def _claims_section(claims: list[evidence.Claim], metric: str, runs: list[Run], 
         "",
         "Groups read: " + ", ".join(f"{s} = `{g}`" for s, g in used.items()) + ". "
         "P(A > B): probability of improvement (a random run of A beats one of B; ties half) with its 95% "
-        "CI; R: IQM over seeds of the fraction of its gain a run kept at the end (of its curve smoothed "
-        "over 10% of its values), with its 95% CI; collapses: R's CI high < 0.5; keeps its gain: R's CI "
-        f"low > 0.5; a claim needs {min_seeds} seeds of each scheme it names (rules: `marl_sp.evidence`).",
+        "CI; R: IQM over seeds of the fraction of its gain a run kept at its end (see collapsed), with its "
+        f"95% CI; collapses: R's CI high < {evidence.COLLAPSE_RETAINED:.2g}; keeps its gain: R's CI low > "
+        f"{evidence.COLLAPSE_RETAINED:.2g}; a claim needs {min_seeds} seeds of each scheme it names (rules: "
+        "`marl_sp.evidence`).",
         "",
         "| claim | verdict | numbers | rule |",
         "|---|---|---|---|",
     ]
     out += [f"| {c.claim} | **{c.verdict}** | {c.evidence} | {c.rule} |" for c in claims]
+    read = sum(c.intervals for c in claims)
+    out += [
+        "",
+        f"The verdicts read {read} intervals of 95%: with no true difference anywhere, about "
+        f"{0.05 * read:.1f} of them would exclude their bound by chance alone (more with few seeds a side, "
+        "where a percentile bootstrap's intervals are too narrow).",
+    ]
     return out
+
+
+def _sources(runs: list[Run]) -> list[str]:
+    """Which values the statistics read: the per-iteration ones, or (logs without them) the logged ones."""
+    metrics = metrics_of(runs)
+    older = [r for r in runs if any(iteration_column(r, m) == m for m in metrics)]
+    line = (
+        "- statistics and curves read per-iteration values: the mean of the episodes that ended in each "
+        "iteration (the `<metric>_iter` columns), weighted by their number, never the logged moving mean "
+        "over `metrics_smoothing_episodes`"
+    )
+    if older:
+        line += "; runs whose logs lack them are read as logged: " + ", ".join(f"`{r.name}`" for r in older)
+    return [line]
 
 
 def _comparisons_table(rows: list[dict[str, Any]], metric: str, order: list[str]) -> list[str]:

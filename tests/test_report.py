@@ -8,15 +8,17 @@ import re
 import statistics
 from pathlib import Path
 
+import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
 from marl_sp import evidence
-from marl_sp.report import default_thresholds, load_runs, main, summarize
+from marl_sp.report import aligned, default_thresholds, load_runs, main, summarize
 
 ITERATIONS = 20
 EMPTY_FIRST = 2  # no episode has finished in the first iterations: empty cells
 PREDATOR = ("predator/hits", "predator/attacks", "predator/hit_rate", "predator/team_return")
+ENDED = "episodes_this_iteration"
 
 
 def reward(scheme: str, seed: int, i: int) -> float:
@@ -27,19 +29,27 @@ def reward(scheme: str, seed: int, i: int) -> float:
 
 
 def metric_rows(scheme: str, seed: int, predator: bool) -> list[dict[str, object]]:
-    rows = []
+    """Rows as training logs them: per iteration the episodes that ended (1 or 2), their means in the
+    ``_iter`` columns, and in the plain columns a moving mean over every episode so far (what a long
+    ``metrics_smoothing_episodes`` window logs), which no statistic may read."""
+    rows, seen = [], []
     for i in range(1, ITERATIONS + 1):
         row: dict[str, object] = {"iteration": i, "env_steps": 1000 * i, "wall_s": 0.5 * i}
+        keys = ["episode_reward_mean", *(PREDATOR if predator else ())]
         if i <= EMPTY_FIRST:
-            row |= {"episode_reward_mean": ""} | ({k: "" for k in PREDATOR} if predator else {})
+            row |= {k: "" for k in keys} | {f"{k}_iter": "" for k in keys} | {ENDED: 0}
         else:
             r = reward(scheme, seed, i)
             hits = 5 * (r + 1100)
             attacks = 3 * hits + 100
-            row["episode_reward_mean"] = r
+            now = {"episode_reward_mean": r}
             if predator:
-                row |= {"predator/hits": hits, "predator/attacks": attacks}
-                row |= {"predator/hit_rate": hits / attacks, "predator/team_return": hits - 0.2 * attacks}
+                now |= {"predator/hits": hits, "predator/attacks": attacks}
+                now |= {"predator/hit_rate": hits / attacks, "predator/team_return": hits - 0.2 * attacks}
+            episodes = 1 + i % 2
+            seen += [now] * episodes
+            row |= {f"{k}_iter": v for k, v in now.items()} | {ENDED: episodes}
+            row |= {k: statistics.mean(e[k] for e in seen) for k in now}
         rows.append(row)
     return rows
 
@@ -76,18 +86,28 @@ def sweep(tmp_path: Path) -> Path:
 
 
 def expected(sweep: Path, scheme: str, metric: str, threshold: float) -> dict[str, float]:
-    """The summary numbers of one scheme, from its metrics.csv files, in plain Python."""
+    """The summary numbers of one scheme, from the per-iteration columns of its metrics.csv files, in plain
+    Python. With 18 iterations of values the smoothing window is one iteration: the curve is the values."""
     finals, bests, drops, steps, collapsed = [], [], [], [], 0
     for path in sorted(sweep.rglob(f"selfplay={scheme},seed=*/metrics.csv")):
         with path.open(newline="") as f:
-            pairs = [(int(r["env_steps"]), float(r[metric])) for r in csv.DictReader(f) if r[metric] != ""]
+            rows = [r for r in csv.DictReader(f) if r[f"{metric}_iter"] != ""]
+        pairs = [(int(r["env_steps"]), float(r[f"{metric}_iter"])) for r in rows]
+        episodes = [int(r[ENDED]) for r in rows]
         values = [v for _, v in pairs]
-        finals.append(values[-1])
-        bests.append(max(values))
+        share, taken, total = 0.1 * sum(episodes), 0.0, 0.0  # final: the last 10% of the episodes
+        for v, e in zip(reversed(values), reversed(episodes), strict=True):
+            take = min(e, share - taken)
+            if take <= 0:
+                break
+            total, taken = total + take * v, taken + take
+        finals.append(total / taken)
+        best, first, end = max(values), values[0], values[-1]
+        bests.append(best)
         drops.append(max(max(values[: t + 1]) - values[t] for t in range(len(values))))
-        steps += [next(s for s, v in pairs if v >= threshold)] if max(values) >= threshold else []
-        best = max(values)
-        collapsed += values[-1] < best - 0.5 * (best - values[0]) and best - values[-1] > 0.1 * abs(best)
+        steps += [next(s for s, v in pairs if v >= threshold)] if best >= threshold else []
+        retained = (end - first) / (best - first) if best > first else float(end == first)
+        collapsed += retained < 2 / 3 and best - end > 0.1 * abs(best)
     return {
         "seeds": len(finals),
         "final_mean": statistics.mean(finals),
@@ -114,7 +134,12 @@ def test_report_files_and_numbers(sweep: Path, tmp_path: Path, capsys: pytest.Ca
     assert not (out / "gate.png").exists()  # no menagerie.jsonl in these runs: gate.csv has no rows
     assert (out / "gate.csv").read_text().startswith("run,label,seed,policy_group,candidates,admits,rejects")
     md = (out / "summary.md").read_text()
-    for text in ("ddof=1", "0.5 (best − first value)", "threshold ≥ -700", "env: adversarial_pursuit"):
+    for text in (
+        "ddof=1",
+        "kept less than 0.67 of their gain",
+        "threshold ≥ -700",
+        "env: adversarial_pursuit",
+    ):
         assert text in md
     with (out / "summary.csv").open(newline="") as f:
         hits_rows = [r for r in csv.DictReader(f) if r["metric"] == "predator/hits"]
@@ -303,8 +328,11 @@ def test_claims_summary_and_comparisons(tmp_path: Path, shapes: dict, seeds: int
         for prefix in ("", "auc_"):
             low, point, high = (float(row[f"{prefix}iqm{s}"]) for s in ("_ci_low", "", "_ci_high"))
             assert low <= point <= high, row
+        # final: the last 10% of 38 one-episode iterations, i.e. the last 3 and 0.8 of the one before
+        last = range(CLAIM_ITERATIONS - 3, CLAIM_ITERATIONS + 1)
         finals = [
-            shaped(shapes[r.scheme], r.seed, CLAIM_ITERATIONS)
+            sum(w * shaped(shapes[r.scheme], r.seed, i) for w, i in zip((0.8, 1, 1, 1), last, strict=True))
+            / 3.8
             for r in load_runs(sweep)
             if r.group == row["label"]
         ]
@@ -335,6 +363,8 @@ def test_claims_summary_and_comparisons(tmp_path: Path, shapes: dict, seeds: int
         assert f"P(naive > baseline) = {quoted}" in claim, (claim, quoted)
     if seeds == 5 and shapes is PAPER:  # 5 seeds that never overlap: P = 1 with CI [1, 1]
         assert float(pairs["max_reward", "naive", "final"]["ci_low"]) == 1.0
+        assert "1.00 [1.00, 1.00] (degenerate)" in (out / "summary.md").read_text()
+    assert re.search(r"The verdicts read \d+ intervals of 95%", (out / "summary.md").read_text())
 
     if seeds == 2:  # the bootstrap is seeded: a second report is the same
         main([str(sweep), "--out", str(tmp_path / "again"), "--reps", "100"])
@@ -349,6 +379,15 @@ def test_probability_of_improvement_is_one_interval_read_both_ways() -> None:
     yx = evidence.probability_of_improvement(y, x, reps=500)
     assert (yx.point, yx.low, yx.high) == pytest.approx((1 - xy.point, 1 - xy.high, 1 - xy.low))
     assert xy.low < xy.point < xy.high  # a real interval, not a degenerate one that mirrors trivially
+
+
+def test_a_mean_over_a_few_episodes_has_a_student_t_interval() -> None:
+    """8 seeded episodes are too few for the normal 1.96: the interval is Student-t's, 2.365 for 7 df."""
+    x = [3.0, 1.0, 4.0, 1.0, 5.0, 9.0, 2.0, 6.0]
+    got = evidence.mean_interval(x)
+    half = 2.3646 * statistics.stdev(x) / 8**0.5
+    assert (got.point, got.low, got.high) == pytest.approx((3.875, 3.875 - half, 3.875 + half), rel=1e-4)
+    assert np.isnan(evidence.mean_interval([1.0]).low)
 
 
 def test_crossplay_by_group_scores_each_side_against_trained_opponents_only() -> None:
@@ -417,3 +456,74 @@ def test_a_real_smoke_sweep_reports_statistics_and_gate(make_cfg, tmp_path: Path
     assert set(verdicts(out).values()) == {"can't tell at this budget"}  # one seed each
     for c in read_rows(out / "comparisons.csv"):
         assert 0 <= float(c["ci_low"]) <= float(c["probability_of_improvement"]) <= float(c["ci_high"]) <= 1
+
+
+# ---------------------------------------------------------------- per-iteration statistics, not the window
+
+STUDY_ITERATIONS = 140  # the study's 140k env steps at 1,000 a batch, 2 episodes ending per iteration
+SMOOTHING_EPISODES = 100  # the logged moving mean's window: 50 iterations, more than a third of the run
+
+
+def logged_run(
+    job: Path,
+    hits_at: dict[int, float],
+    seed: int = 0,
+    noise: float = 0.0,
+    iterations: int = STUDY_ITERATIONS,
+) -> None:
+    """A run dir whose metrics.csv is what training logs: per iteration two episodes with the given hits
+    (plus seeded noise), their mean in ``_iter``, and the moving mean over the last 100 episodes."""
+    rng = np.random.default_rng(seed)
+    recent: list[float] = []
+    rows = []
+    for i in range(1, iterations + 1):
+        episodes = list(hits_at[i] + noise * rng.standard_normal(2))
+        recent = (recent + episodes)[-SMOOTHING_EPISODES:]
+        rows.append(
+            {
+                "iteration": i,
+                "env_steps": 1000 * i,
+                "predator/hits": statistics.mean(recent),
+                "predator/hits_iter": statistics.mean(episodes),
+                ENDED: 2,
+            }
+        )
+    write_job(job, job_config("none", seed), rows)
+
+
+def test_a_late_collapse_is_flagged(tmp_path: Path) -> None:
+    """Hits rise to 1,800, hold, then fall to 900 over the last 20% of the run: a collapse. The 100-episode
+    mean, which reaches back 50 iterations, still reads 1,530 at the end and would flag none."""
+    fall_from = int(0.8 * STUDY_ITERATIONS)
+    hits = {
+        i: min(200 + 40 * i, 1800) - max(0, i - fall_from) * 900 / (STUDY_ITERATIONS - fall_from)
+        for i in range(1, STUDY_ITERATIONS + 1)
+    }
+    logged_run(tmp_path / "run", hits, noise=30.0)
+
+    (row,) = [r for r in summarize(load_runs(tmp_path), reps=20) if r["metric"] == "predator/hits"]
+    assert row["collapsed"] == 1
+    assert row["final_mean"] < 1200  # the mean over the last 10% of the episodes: 900 to 1,350
+    assert row["best_mean"] == pytest.approx(1800, abs=60)
+
+
+def test_a_flat_run_has_no_step_where_a_long_window_would_fill(tmp_path: Path) -> None:
+    """Hits rise until 20k env steps and hold at 1,500 after: every statistic and the drawn curve read
+    1,500 from the plateau on, with no step at 50 iterations (100 episodes), where the logged moving mean
+    first forgets the rise and jumps."""
+    hits = {i: min(100 * i, 1500.0) for i in range(1, STUDY_ITERATIONS + 1)}
+    for length in (45, 60, STUDY_ITERATIONS):  # the run stopped before, just after and long after the fill
+        logged_run(tmp_path / f"cut{length}", hits, iterations=length)
+
+    for run in load_runs(tmp_path):
+        row = next(
+            r for r in summarize([run], {"predator/hits": 1400.0}, reps=20) if r["metric"] == "predator/hits"
+        )
+        assert row["final_mean"] == pytest.approx(1500) and row["best_mean"] == pytest.approx(1500)
+        assert row["steps_to_threshold_mean"] <= 15_000
+        assert row["collapsed"] == 0 and row["max_drop_mean"] == pytest.approx(0)
+        steps, values = aligned([run], "predator/hits")
+        plateau = values[0][steps >= 20_000]  # the smoothing window (at most 7 iterations) past the rise
+        assert plateau == pytest.approx(np.full_like(plateau, 1500.0))
+    logged = run.metrics["predator/hits"]
+    assert logged[54] - logged[44] > 100  # the logged 100-episode mean jumps as the window fills
