@@ -18,10 +18,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import CONF, TINY
+from conftest import TINY
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from marl_sp import CONF_DIR
 from marl_sp.envs.pettingzoo import make_parallel_env, resolve_module
 from marl_sp.evaluate import main as evaluate_main
 from marl_sp.report import main as report_main
@@ -34,7 +35,7 @@ EVALUATE = ["--episodes", "1", "--worlds", "1", "--no-references"]
 
 
 def config(*overrides: str):
-    with initialize_config_dir(config_dir=CONF, version_base=None):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         return compose(config_name="config", overrides=list(overrides))
 
 
@@ -160,7 +161,7 @@ def test_the_targets_list_holds_the_conf_trees_and_only_the_projects_own():
     from marl_sp.config import TARGETS, check_targets
     from marl_sp.envs import make_env
 
-    for yaml in Path(CONF).rglob("*.yaml"):
+    for yaml in Path(CONF_DIR).rglob("*.yaml"):
         check_targets(OmegaConf.to_container(OmegaConf.load(yaml)))
     for target in TARGETS:
         built = get_object(target)
