@@ -25,12 +25,12 @@ from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from marl_sp import evidence
-from marl_sp.config import build, check_targets
+from marl_sp.config import build, check_stored, check_targets, check_uninterpolated
 from marl_sp.envs import MAGENT_ENVS
 from marl_sp.envs.stats import EpisodeStats
 from marl_sp.envs.tasks import CrossPlay, Task, make_task
 from marl_sp.ppo import make_actor
-from marl_sp.run import RunDir, find_runs, load_checkpoint, usable_runs
+from marl_sp.run import RunDir, find_runs, usable_runs
 
 
 @torch.no_grad()
@@ -56,8 +56,9 @@ def load_policies(run_dir: str | Path, env, device: str = "cpu") -> dict:
     The model is rebuilt from the stored configuration through ``build``, which allows only this
     project's classes: a checkpoint is data, and nothing it names runs.
     """
-    saved = load_checkpoint(RunDir(run_dir).checkpoint, map_location=device)
-    check_targets(saved["config"])
+    run = RunDir(run_dir)
+    saved = run.load_checkpoint(map_location=device)
+    check_stored(saved["config"], run.checkpoint)
     model = build(OmegaConf.create(saved["config"])["model"])
     actors = {}
     for group in env.group_map:
@@ -374,6 +375,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     env_cfg.update(
         num_envs=args.worlds, seed=args.seed, return_state=False, device="cpu", backend=backend, stagger=False
     )
+    check_uninterpolated(env_cfg)  # a stored config is read as written: nothing in it is resolved
     env = build(OmegaConf.create(env_cfg))
     task = make_task(env_cfg)
     setup = task.crossplay(env)

@@ -28,7 +28,7 @@ from matplotlib.ticker import FuncFormatter
 
 from marl_sp import evidence
 from marl_sp.envs.tasks import REWARD, Metric, known_metrics, make_task
-from marl_sp.run import Run, RunDir, assign_labels, find_runs, read_jsonl, selfplay_sizes, usable_runs
+from marl_sp.run import Run, RunDir, assign_labels, find_runs, read_events, selfplay_sizes, usable_runs
 
 STEPS_LABEL = "environment steps (all worlds)"
 ENDED = "episodes_this_iteration"  # episodes that ended in a row's iteration
@@ -309,8 +309,8 @@ GATE_FIELDS = (
 
 def gate_events(run: Run) -> list[dict[str, Any]]:
     """The admit, reject and evict events of a run's ``menagerie.jsonl`` (none for a baseline)."""
-    records, _ = read_jsonl(RunDir(run.path).menagerie_log)
-    return [r for r in records if r.get("event") in ("admit", "reject", "evict")]
+    records = read_events(RunDir(run.path).menagerie_log, run.path)
+    return [r for r in records if r["event"] in ("admit", "reject", "evict")]
 
 
 def _steps_at(run: Run, iteration: int) -> float:

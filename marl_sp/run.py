@@ -16,6 +16,10 @@ it", "who may write it", "how far did it get" and "what of it can be trusted":
 - ``run.json`` says what became of the run: running, complete, stopped by a signal,
   crashed (with the error), and its configuration (as data); ``find_runs`` reads it for ``report`` and
   ``evaluate``.
+- a run dir may come from someone else: every file in it is read through ``read_file``, which takes
+  regular files only (no device, FIFO or link out of the run dir) within a size bound, and a file that is
+  too large, too deeply nested or not what it should be is a ``RunDirError`` naming it. ``find_runs``
+  lists such a run as unreadable, with that message, and reads the others.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import math
 import os
 import shutil
 import socket
+import stat
 import sys
 import time
 import uuid
@@ -53,8 +58,26 @@ class RunDirLocked(RuntimeError):
     """Another process is writing in this run dir."""
 
 
-class CheckpointError(RuntimeError):
+class RunDirError(RuntimeError):
+    """A file of a run dir that cannot be read as what it should be; the message names it and why."""
+
+
+class CheckpointError(RunDirError):
     """A checkpoint file that cannot be read as one."""
+
+
+# Bounds on what a run dir's files may hold, far above what any real run writes, so that a stranger's run
+# dir cannot make a reader hang or exhaust memory.
+#: metrics.csv and menagerie.jsonl: a 140k-step study's metrics.csv is ~1 MB.
+MAX_LOG_BYTES = 256 * 2**20
+#: a line of a log: a metrics row is a few KB; a menagerie line lists the members, ~40 bytes each.
+MAX_LINE_CHARS = 2**20
+#: run.json, .hydra/config.yaml, a snapshot's meta.json, .lock: a few KB each.
+MAX_TEXT_BYTES = 2**20
+#: a checkpoint, or one tensor of a snapshot: the paper's networks are a few MB.
+MAX_BINARY_BYTES = 2**30
+#: levels of mappings and lists in a JSON or YAML file: a configuration nests 4.
+MAX_DEPTH = 32
 
 
 # ---------------------------------------------------------------- writing safely
@@ -100,21 +123,99 @@ def write_text(path: str | os.PathLike, text: str) -> None:
         tmp.write_text(text)
 
 
+# ---------------------------------------------------------------- reading within bounds
+
+
+def read_file(path: str | os.PathLike, limit: int, root: str | os.PathLike | None = None) -> bytes:
+    """The bytes of ``path``, a regular file of at most ``limit`` bytes inside the folder ``root`` (its own
+    folder by default); anything else (a device, a FIFO, a folder, a link out of ``root``, a larger file)
+    is a ``RunDirError`` naming it, raised before anything is read. A missing file is FileNotFoundError."""
+    path = Path(path)
+    root = Path(root) if root is not None else path.parent
+    try:
+        inside = path.resolve().is_relative_to(root.resolve())
+    except (OSError, RuntimeError):  # a link loop
+        inside = False
+    if not inside:
+        raise RunDirError(f"{path} is a link out of {root}: a run dir's files are read only inside it")
+    try:
+        # O_NONBLOCK: opening a FIFO for reading would otherwise wait for a writer
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except FileNotFoundError:
+        raise
+    except OSError as err:
+        raise RunDirError(f"{path} cannot be opened ({err.strerror})") from None
+    with os.fdopen(fd, "rb") as f:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise RunDirError(f"{path} is not a regular file (a device, FIFO, socket or folder)")
+        if info.st_size > limit:
+            raise RunDirError(f"{path} holds {info.st_size} bytes, more than the {limit} allowed")
+        data = f.read(limit + 1)
+    if len(data) > limit:  # it grew while being read
+        raise RunDirError(f"{path} holds more than the {limit} bytes allowed")
+    return data
+
+
+def read_text(
+    path: str | os.PathLike, limit: int = MAX_TEXT_BYTES, root: str | os.PathLike | None = None
+) -> str:
+    """``read_file`` as UTF-8 text whose lines are at most ``MAX_LINE_CHARS`` long."""
+    try:
+        text = read_file(path, limit, root).decode()
+    except UnicodeDecodeError as err:
+        raise RunDirError(f"{path} is not UTF-8 text (byte {err.start})") from None
+    if max(map(len, text.splitlines()), default=0) > MAX_LINE_CHARS:
+        raise RunDirError(f"{path} has a line longer than {MAX_LINE_CHARS} characters")
+    return text
+
+
+def parse_json(text: str, path: str | os.PathLike) -> Any:
+    """JSON text of ``path`` as data at most ``MAX_DEPTH`` levels deep; ValueError if it does not parse."""
+    try:
+        data = json.loads(text)
+    except RecursionError:  # deeper than the parser's stack, so deeper than MAX_DEPTH too
+        raise _too_deep(path) from None
+    check_depth(data, path)
+    return data
+
+
+def check_depth(data: Any, path: str | os.PathLike, depth: int = 0) -> None:
+    """Mappings and lists in ``data`` nest at most ``MAX_DEPTH`` levels (readers recurse into them)."""
+    if depth > MAX_DEPTH:
+        raise _too_deep(path)
+    if isinstance(data, dict):
+        data = list(data.values())
+    if isinstance(data, list | tuple):
+        for item in data:
+            if isinstance(item, dict | list | tuple):
+                check_depth(item, path, depth + 1)
+
+
+def _too_deep(path: str | os.PathLike) -> RunDirError:
+    return RunDirError(f"{path} nests mappings or lists deeper than {MAX_DEPTH} levels")
+
+
 # ---------------------------------------------------------------- logs
 
 
-def read_csv(path: str | os.PathLike) -> tuple[list[str], list[list[str]], bool]:
-    """(header, whole rows, torn) of a CSV log: a last line without its newline, or a row with another
-    number of cells than the header (two rows merged by a kill), is torn and left out."""
+def read_csv(
+    path: str | os.PathLike, root: str | os.PathLike | None = None
+) -> tuple[list[str], list[list[str]], bool]:
+    """(header, whole rows, torn) of a CSV log (``read_file`` within ``root``): a last line without its
+    newline, or a row with another number of cells than the header (two rows merged by a kill), is torn
+    and left out."""
     path = Path(path)
     if not path.exists():
         return [], [], False
-    text = path.read_text()
-    lines = text.splitlines(keepends=True)
+    lines = read_text(path, MAX_LOG_BYTES, root).splitlines(keepends=True)
     torn = bool(lines) and not lines[-1].endswith("\n")
     if torn:
         lines = lines[:-1]
-    rows = list(csv.reader(lines))
+    try:
+        rows = list(csv.reader(lines))
+    except csv.Error as err:
+        raise RunDirError(f"{path} cannot be read as a CSV log ({err})") from None
     if not rows:
         return [], [], torn
     header, body = rows[0], rows[1:]
@@ -130,20 +231,43 @@ def write_csv(path: str | os.PathLike, header: list[str], rows: list[list[Any]])
     write_text(path, buffer.getvalue())
 
 
-def read_jsonl(path: str | os.PathLike) -> tuple[list[dict[str, Any]], bool]:
-    """(records, torn) of a JSON-lines log; lines that do not parse (torn by a kill) are left out."""
+def read_jsonl(path: str | os.PathLike, root: str | os.PathLike | None = None) -> tuple[list[Any], bool]:
+    """(records, torn) of a JSON-lines log (``read_file`` within ``root``); lines that do not parse (torn
+    by a kill) are left out."""
     path = Path(path)
     if not path.exists():
         return [], False
     records, torn = [], False
-    for line in path.read_text().splitlines(keepends=True):
+    for line in read_text(path, MAX_LOG_BYTES, root).splitlines(keepends=True):
         try:
             if not line.endswith("\n"):
                 raise ValueError("no newline")
-            records.append(json.loads(line))
+            records.append(parse_json(line, path))
         except ValueError:
             torn = True
     return records, torn
+
+
+def read_events(path: str | os.PathLike, root: str | os.PathLike | None = None) -> list[dict[str, Any]]:
+    """The events of a ``menagerie.jsonl`` (``read_jsonl``); a record that is not a mapping with an integer
+    ``iteration``, a string ``event`` and a string (or no) ``group`` is a ``RunDirError`` naming the file."""
+    records, _ = read_jsonl(path, root)
+    for number, record in enumerate(records, 1):
+        if not (
+            isinstance(record, dict)
+            and _is_int(record.get("iteration"))
+            and isinstance(record.get("event"), str)
+            and isinstance(record.get("group"), str | None)
+        ):
+            raise RunDirError(
+                f"{path}: record {number} is no menagerie event (a mapping with an integer iteration, a "
+                f"string event and group): {json.dumps(record)[:100]}"
+            )
+    return records
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def append_jsonl(path: str | os.PathLike, record: dict[str, Any]) -> None:
@@ -204,9 +328,10 @@ class RunDir:
             lock.acquire()
         except Timeout:
             try:
-                holder = json.loads(self.lock_file.read_text() or "{}")
-            except (OSError, ValueError):
+                holder = parse_json(read_text(self.lock_file) or "{}", self.lock_file)
+            except (OSError, ValueError, RunDirError):
                 holder = {}
+            holder = holder if isinstance(holder, dict) else {}
             raise RunDirLocked(
                 f"{self.path} is being written by another run (pid {holder.get('pid', '?')} on host "
                 f"{holder.get('host', '?')}, since {holder.get('since', '?')}); wait for it to end, or "
@@ -252,11 +377,27 @@ class RunDir:
         write_text(self.status_file, json.dumps(status, indent=1) + "\n")
 
     def read_status(self) -> dict[str, Any] | None:
-        try:
-            status = json.loads(self.status_file.read_text())
-        except (OSError, ValueError):
+        """``run.json`` (None if there is none); one that is not what ``write_status`` writes is a
+        ``RunDirError`` naming it."""
+        if not self.status_file.exists():
             return None
-        return status if isinstance(status, dict) else None
+        try:
+            status = parse_json(read_text(self.status_file, root=self.path), self.status_file)
+        except ValueError as err:
+            raise RunDirError(f"{self.status_file} is not JSON ({err})") from None
+        if not isinstance(status, dict):
+            raise RunDirError(f"{self.status_file} is not a mapping but {type(status).__name__}")
+        fields = {"state": (*STATES, None), "iterations": int, "config": dict, "error": str, "signal": str}
+        for key, allowed in fields.items():
+            value = status.get(key)
+            ok = (
+                value in allowed
+                if isinstance(allowed, tuple)
+                else value is None or isinstance(value, allowed)
+            )
+            if not ok or isinstance(value, bool):
+                raise RunDirError(f"{self.status_file}: {key}={value!r} is not what run.json holds")
+        return status
 
     # ------------------------------------------------------------------ logs
     def truncate_logs(self, iteration: int | None) -> None:
@@ -270,12 +411,12 @@ class RunDir:
                 log.unlink(missing_ok=True)
             return
         if self.metrics.exists():
-            header, rows, _ = read_csv(self.metrics)
+            header, rows, _ = read_csv(self.metrics, self.path)
             at = header.index("iteration") if "iteration" in header else None
             kept = [r for r in rows if at is not None and _number(r[at]) <= iteration]
             write_csv(self.metrics, header, kept)
         if self.menagerie_log.exists():
-            records, _ = read_jsonl(self.menagerie_log)
+            records, _ = read_jsonl(self.menagerie_log, self.path)
             kept = [r for r in records if isinstance(r, dict) and _number(r.get("iteration")) <= iteration]
             write_text(self.menagerie_log, "".join(json.dumps(r) + "\n" for r in kept))
 
@@ -287,20 +428,24 @@ class RunDir:
         return self.checkpoint
 
     def load_checkpoint(self, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-        return load_checkpoint(self.checkpoint, map_location)
+        return load_checkpoint(self.checkpoint, map_location, root=self.path)
 
 
 #: What every checkpoint holds; a file without them is no checkpoint of this project.
 CHECKPOINT_KEYS = ("config", "iteration", "counters", "learners")
 
 
-def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """A checkpoint as plain data; never unpickles objects, and names the file when it cannot be read."""
+def load_checkpoint(
+    path: str | os.PathLike, map_location: str | torch.device = "cpu", root: str | os.PathLike | None = None
+) -> dict[str, Any]:
+    """A checkpoint as plain data (``read_file`` within ``root``); never unpickles objects, and names the
+    file when it cannot be read."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise FileNotFoundError(f"no checkpoint at {path}")
+    data = read_file(path, MAX_BINARY_BYTES, root)
     try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
+        state = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
     except Exception as err:  # truncated, empty, random or foreign files fail in many ways
         raise CheckpointError(
             f"{path} cannot be read as a checkpoint ({type(err).__name__}: it is truncated, corrupted or "
@@ -310,6 +455,7 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     missing = [k for k in CHECKPOINT_KEYS if not isinstance(state, dict) or k not in state]
     if missing:
         raise CheckpointError(f"{path} is not a checkpoint of this project: it lacks {missing}")
+    check_depth(state, path)
     return state
 
 
@@ -317,22 +463,25 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
 _MEMMAP_META = ("shape", "device", "_type", "_format_version", "_class", "names")
 
 
-def read_tensors(folder: str | os.PathLike):
+def read_tensors(folder: str | os.PathLike, like: Any = None, root: str | os.PathLike | None = None):
     """A tensordict saved with ``TensorDict.memmap``, read as tensors only.
 
     ``TensorDict.load_memmap`` would unpickle a non-tensor field (``other.pickle``) and build the class
     that ``meta.json`` names; here a field that is not a plain tensor or a nested tensordict is an error
-    naming the folder, and the tensors are copied out of their files.
+    naming the folder, and the tensors are copied out of their files (``read_file`` within ``root``, the
+    folder by default). ``like`` (a tensordict, e.g. the parameters of the model a snapshot is for): the
+    fields, dtypes and shapes meta.json declares must be its own, each checked before its file is read.
     """
     from tensordict import TensorDict
 
     folder = Path(folder)
+    root = Path(root) if root is not None else folder
 
     def refuse(why: str) -> CheckpointError:
         return CheckpointError(f"snapshot folder {folder}: {why}; snapshot folders hold tensors only")
 
     try:
-        meta = json.loads((folder / "meta.json").read_text())
+        meta = parse_json(read_text(folder / "meta.json", root=root), folder / "meta.json")
     except (OSError, ValueError) as err:
         raise refuse(f"no readable meta.json ({type(err).__name__})") from None
     if not isinstance(meta, dict):
@@ -343,25 +492,54 @@ def read_tensors(folder: str | os.PathLike):
             continue
         if not isinstance(entry, dict) or not key or "/" in key or key in (".", ".."):
             raise refuse(f"field {key!r} is not a tensor")
-        if entry.get("type") == "TensorDict":
-            fields[key] = read_tensors(folder / key)
+        nested = entry.get("type") == "TensorDict"
+        if not nested:
+            dtype = getattr(torch, str(entry.get("dtype", "")).removeprefix("torch."), None)
+            if "type" in entry or not isinstance(dtype, torch.dtype) or entry.get("is_nested"):
+                raise refuse(f"field {key!r} is not a tensor ({entry.get('type') or entry.get('dtype')})")
+            shape = _shape(entry.get("shape", []), refuse, f"field {key!r}")
+        if like is not None:
+            model = like.get(key) if key in like.keys() else None
+            declared = "a tensordict" if nested else f"{dtype} {shape}"
+            if declared != _declared(model):
+                raise refuse(f"field {key!r} is {declared}; the model's is {_declared(model)}")
+        if nested:
+            fields[key] = read_tensors(folder / key, None if like is None else like.get(key), root)
             continue
-        dtype = getattr(torch, str(entry.get("dtype", "")).removeprefix("torch."), None)
-        if "type" in entry or not isinstance(dtype, torch.dtype) or entry.get("is_nested"):
-            raise refuse(f"field {key!r} is not a tensor ({entry.get('type') or entry.get('dtype')})")
-        shape = [int(n) for n in entry.get("shape", [])]
         count = math.prod(shape)
+        size = count * dtype.itemsize
+        if size > MAX_BINARY_BYTES:
+            raise refuse(f"field {key!r} declares {size} bytes, more than the {MAX_BINARY_BYTES} allowed")
         file = folder / f"{key}.memmap"
-        expected = count * dtype.itemsize
-        if count and (not file.is_file() or file.stat().st_size != expected):
-            raise refuse(f"field {key!r}: {file.name} does not hold {expected} bytes")
-        data = file.read_bytes() if count else b""
+        try:
+            data = read_file(file, size, root) if count else b""
+        except (OSError, RunDirError) as err:
+            raise refuse(f"field {key!r}: {file.name} does not hold {size} bytes ({err})") from None
+        if len(data) != size:
+            raise refuse(f"field {key!r}: {file.name} does not hold {size} bytes")
         fields[key] = (
             torch.frombuffer(bytearray(data), dtype=dtype).reshape(shape).clone()
             if count
             else torch.empty(shape, dtype=dtype)
         )
-    return TensorDict(fields, batch_size=[int(n) for n in meta.get("shape", [])])
+    missing = [] if like is None else sorted(set(like.keys()) - set(fields))
+    if missing:
+        raise refuse(f"it lacks the model's fields {missing}")
+    return TensorDict(fields, batch_size=_shape(meta.get("shape", []), refuse, "its batch"))
+
+
+def _declared(value: Any) -> str:
+    """What a field of a model's parameters is, as ``read_tensors`` compares it to a snapshot's."""
+    if value is None:
+        return "no field"
+    return f"{value.dtype} {list(value.shape)}" if torch.is_tensor(value) else "a tensordict"
+
+
+def _shape(value: Any, refuse, what: str) -> list[int]:
+    """A shape from meta.json: a list of integers >= 0."""
+    if not isinstance(value, list) or not all(_is_int(n) and n >= 0 for n in value):
+        raise refuse(f"{what}'s shape {value!r} is not a list of integers >= 0")
+    return value
 
 
 def _now() -> str:
@@ -384,7 +562,7 @@ class Run:
 
     path: Path
     config: dict[str, Any]
-    status: str  # complete, incomplete, crashed, running
+    status: str  # complete, incomplete, crashed, running, unreadable (a malformed file: detail says which)
     detail: str  # what the status means for this run, e.g. "killed at iteration 8 of 30"
     torn: bool  # metrics.csv had torn lines (left out)
     env_steps: np.ndarray
@@ -405,46 +583,82 @@ class Run:
 
 def is_run_dir(path: Path) -> bool:
     run = RunDir(path)
-    return run.checkpoint.is_file() or run.hydra_config.is_file() or run.status_file.is_file()
+    try:
+        return run.checkpoint.exists() or run.hydra_config.exists() or run.status_file.exists()
+    except OSError:  # a folder that may not be looked into
+        return False
+
+
+def _subfolders(folder: Path, root: Path) -> list[Path]:
+    """The folders in ``folder`` to look for runs in: not hidden, and not links out of ``root`` (the
+    resolved folder the search started at); none, with a warning, if it cannot be listed."""
+    try:
+        children = [c for c in folder.iterdir() if c.name[0] != "." and c.is_dir()]
+        return [c for c in children if c.resolve().is_relative_to(root)]
+    except (OSError, RuntimeError) as err:  # RuntimeError: a link loop
+        print(f"warning: {folder}: not searched for runs ({err})", file=sys.stderr)
+        return []
 
 
 def find_runs(paths: list[str | os.PathLike], max_depth: int = 3) -> list[Run]:
     """Every run dir given, or at most ``max_depth`` levels below the given folders, labelled and in order.
 
-    A run dir is a folder with a checkpoint, a Hydra config or a ``run.json``. Its status comes from
-    ``run.json``, its metrics and its budget: complete; incomplete (stopped, killed or still running, and
-    how far); crashed (with the error, also a job that never logged a row).
+    A run dir is a folder with a checkpoint, a Hydra config or a ``run.json``; links out of a given
+    folder are not followed. Its status comes from ``run.json``, its metrics and its budget: complete;
+    incomplete (stopped, killed or still running, and how far); crashed (with the error, also a job that
+    never logged a row); unreadable (a file of it is malformed: the ``RunDirError``, which names it).
     """
     dirs: list[Path] = []
     for path in map(Path, paths):
         if not path.is_dir():
             raise FileNotFoundError(f"{path} does not exist or is not a directory")
-        found, level = [], [path]
+        found, level, root = [], [path], path.resolve()
         for _ in range(max_depth + 1):
             found += [d for d in level if is_run_dir(d)]
-            level = sorted(
-                c for d in level if not is_run_dir(d) for c in d.iterdir() if c.is_dir() and c.name[0] != "."
-            )
+            level = sorted(c for d in level if not is_run_dir(d) for c in _subfolders(d, root))
         if not found:
             raise FileNotFoundError(
                 f"no training run in {path}: no folder up to {max_depth} levels below it holds "
                 f"checkpoints/{LAST}, .hydra/config.yaml or run.json"
             )
         dirs += sorted(found)
-    runs = [read_run(d) for d in dict.fromkeys(dirs)]
+    unique: dict[Path, Path] = {}  # a run reached by a link too is read once
+    for d in dirs:
+        unique.setdefault(d.resolve(), d)
+    runs = [_read_or_unreadable(d) for d in unique.values()]
     # the Hydra dir of a `resume=<run>` job only logs that job: its run is the one it resumed
     runs = [r for r in runs if not (r.config.get("resume") and not RunDir(r.path).metrics.exists())]
     assign_labels(runs)
     return sorted(runs, key=_order_key)
 
 
+def _read_or_unreadable(path: Path) -> Run:
+    """``read_run``; a run with a malformed file is an unreadable one, the error its detail."""
+    try:
+        return read_run(path)
+    except RunDirError as err:
+        detail = f"unreadable: {err}"
+        return Run(path, {}, "unreadable", detail, False, np.array([]), {}, warnings=[f"{path}: {detail}"])
+
+
 def read_run(path: Path) -> Run:
-    """One run dir, its status judged (labels still unset)."""
+    """One run dir, its status judged (labels still unset); a malformed file is a ``RunDirError``."""
+    from marl_sp.config import check_stored_config
+
     run_dir = RunDir(path)
-    header, rows, torn = read_csv(run_dir.metrics)
+    header, rows, torn = read_csv(run_dir.metrics, path)
     columns = {c: np.array([_cell(r[i]) for r in rows]) for i, c in enumerate(header)}
+    if not np.isfinite(columns.get("iteration", [])).all():
+        raise RunDirError(f"{run_dir.metrics}: its iteration column holds cells that are no numbers")
     status = run_dir.read_status() or {}
-    config = status.get("config") or _read_config(run_dir)
+    config, source = (
+        (status["config"], run_dir.status_file) if status.get("config") else _read_config(run_dir)
+    )
+    try:
+        check_stored_config(config)
+    except ValueError as err:
+        raise RunDirError(f"{source}: {err}") from None
+    read_events(run_dir.menagerie_log, path)  # report reads them: a malformed log leaves the run out
     done = int(columns["iteration"][-1]) if len(columns.get("iteration", [])) else 0
     planned = status.get("iterations") or _planned(config)
     state = status.get("state")
@@ -492,21 +706,27 @@ def _cell(cell: str) -> float:
         return math.nan
 
 
-def _read_config(run_dir: RunDir) -> dict[str, Any]:
-    """The run's configuration as data: the Hydra config of its job (interpolations resolved where they
-    can be), or else its checkpoint's. Nothing in it is built here."""
+def _read_config(run_dir: RunDir) -> tuple[Any, Path]:
+    """The run's configuration as data, and the file it is from: the Hydra config of its job, as written
+    (an interpolation stays a string: resolving one may read an environment variable), or else its
+    checkpoint's. Nothing in it is built here."""
     from omegaconf import OmegaConf
 
-    if run_dir.hydra_config.is_file():
-        cfg = OmegaConf.load(run_dir.hydra_config)
+    path = run_dir.hydra_config
+    if path.exists():
+        text = read_text(path, root=run_dir.path)
         try:
-            return OmegaConf.to_container(cfg, resolve=True)
-        except Exception:  # unresolvable interpolations, e.g. ${hydra:...}, take many shapes
-            return OmegaConf.to_container(cfg, resolve=False)
+            config = OmegaConf.to_container(OmegaConf.create(text), resolve=False)
+        except RecursionError:
+            raise _too_deep(path) from None
+        except Exception as err:  # malformed YAML fails in many ways
+            raise RunDirError(f"{path} cannot be read as a configuration ({type(err).__name__})") from None
+        check_depth(config, path)
+        return config, path
     try:
-        return dict(load_checkpoint(run_dir.checkpoint)["config"])
+        return load_checkpoint(run_dir.checkpoint, root=run_dir.path)["config"], run_dir.checkpoint
     except (CheckpointError, FileNotFoundError):
-        return {}
+        return {}, run_dir.checkpoint
 
 
 def _planned(config: dict[str, Any]) -> int | None:
@@ -547,12 +767,14 @@ def _order_key(r: Run) -> tuple:
 
 
 def usable_runs(runs: list[Run], include_incomplete: bool = False) -> list[Run]:
-    """The runs to aggregate: complete ones (all but the crashed with ``include_incomplete``); a warning
-    line per run that is not complete."""
+    """The runs to aggregate: complete ones (all but the crashed and unreadable with
+    ``include_incomplete``); a warning line per run that is not complete."""
     for run in runs:
         for line in run.warnings:
             print(f"warning: {line}", file=sys.stderr)
-    keep = [r for r in runs if r.complete or (include_incomplete and r.status != "crashed")]
+    keep = [
+        r for r in runs if r.complete or (include_incomplete and r.status not in ("crashed", "unreadable"))
+    ]
     if not keep:
         raise FileNotFoundError(
             f"no complete run among {len(runs)} (see the warnings above)"

@@ -61,7 +61,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_overrides: list[str] | No
     with run.writing():
         saved = run.load_checkpoint() if run.checkpoint.exists() else None
         if saved is not None:
-            cfg = resumed_config(saved["config"], cfg, resume_overrides or [])
+            cfg = resumed_config(saved["config"], cfg, resume_overrides or [], source=run.checkpoint)
         check_config(cfg)
         algo = build(cfg.algo)
         iterations = math.ceil(cfg.total_env_steps / algo.frames_per_batch)

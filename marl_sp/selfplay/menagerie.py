@@ -41,15 +41,25 @@ class Snapshot:
 
 
 class Menagerie:
-    """At most ``capacity`` snapshots of one group's policy, oldest first."""
+    """At most ``capacity`` snapshots of one group's policy, oldest first.
 
-    def __init__(self, capacity: int, directory: str | os.PathLike | None = None) -> None:
+    ``template``: the parameters of the policy (``TensorDict.from_module``); a snapshot folder read back
+    must hold exactly its fields, dtypes and shapes (a stranger's folder may declare any).
+    """
+
+    def __init__(
+        self,
+        capacity: int,
+        directory: str | os.PathLike | None = None,
+        template: TensorDictBase | None = None,
+    ) -> None:
         if not isinstance(capacity, int) or capacity < 1:
             raise ValueError(
                 f"selfplay.size (the menagerie's capacity) must be an integer >= 1, got {capacity!r}"
             )
         self.capacity = capacity
         self.directory = Path(directory) if directory is not None else None
+        self.template = template
         self.members: list[Snapshot] = []
         self.next_id = 0
 
@@ -102,7 +112,7 @@ class Menagerie:
 
     def read(self, meta: dict[str, Any]) -> Snapshot:
         """A snapshot from its folder and metadata (as ``Snapshot.meta`` gives it)."""
-        params = read_tensors(self._folder(meta["id"])).lock_()
+        params = read_tensors(self._folder(meta["id"]), like=self.template).lock_()
         reward = math.nan if meta["reward"] is None else float(meta["reward"])
         return Snapshot(meta["id"], meta["iteration"], reward, params, dict(meta["ratings"]))
 

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 
 from marl_sp.ppo import GroupPolicy, current_policy_steps
@@ -64,7 +64,7 @@ class SelfPlay:
     ) -> None:
         role.check_group(group, n_agents, num_envs)
         self.group, self.actor, self.gate, self.sampler, self.role = group, actor, gate, sampler, role
-        self.menagerie = Menagerie(size, directory)
+        self.menagerie = Menagerie(size, directory, template=TensorDict.from_module(actor.current))
         self.num_envs, self.n_agents, self.episode_length = num_envs, n_agents, episode_length
         self.log_path = Path(log_path)
         self.rewards: deque[float] = deque(maxlen=reward_window)  # the batch rewards, for the log
