@@ -35,6 +35,7 @@ import stat
 import sys
 import time
 import uuid
+import zipfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -445,7 +446,13 @@ def load_checkpoint(
         raise FileNotFoundError(f"no checkpoint at {path}")
     data = read_file(path, MAX_BINARY_BYTES, root)
     try:
+        # torch.save writes a zip archive of uncompressed entries; torch.load would also take compressed
+        # ones (which may unpack to any size) and its legacy format (which allocates what its header says)
+        if any(e.compress_type != zipfile.ZIP_STORED for e in zipfile.ZipFile(io.BytesIO(data)).infolist()):
+            raise CheckpointError(f"{path} is not a checkpoint of this project: its entries are compressed")
         state = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
+    except CheckpointError:
+        raise
     except Exception as err:  # truncated, empty, random or foreign files fail in many ways
         raise CheckpointError(
             f"{path} cannot be read as a checkpoint ({type(err).__name__}: it is truncated, corrupted or "

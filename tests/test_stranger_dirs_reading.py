@@ -16,6 +16,7 @@ import resource
 import shutil
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -24,7 +25,7 @@ from conftest import TINY
 from omegaconf import OmegaConf
 
 from marl_sp.report import main as report_main
-from marl_sp.run import RunDir, find_runs
+from marl_sp.run import CheckpointError, RunDir, find_runs
 from marl_sp.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -188,6 +189,24 @@ def test_a_snapshot_declaring_a_shape_the_model_lacks_is_refused_before_allocati
     last = done.stderr.strip().splitlines()[-1]
     assert "MemoryError" not in done.stderr and "CheckpointError" in last, done.stderr[-2000:]
     assert f"snapshot folder {folder}: field 'weight' is torch.float32 [5, {2**30}]; the model's is" in last
+
+
+def test_a_checkpoint_of_compressed_entries_is_refused_before_unpacking(make_cfg, trained):
+    checkpoint = RunDir(trained).checkpoint
+    original = zipfile.ZipFile(checkpoint)
+    deflated = checkpoint.with_name("deflated.pt")
+    with zipfile.ZipFile(
+        deflated, "w", zipfile.ZIP_DEFLATED
+    ) as archive:  # a zip bomb's form, torch.load takes it
+        for entry in original.infolist():
+            archive.writestr(entry.filename, original.read(entry))
+    deflated.replace(checkpoint)
+    more = "total_env_steps=400"
+    with pytest.raises(
+        CheckpointError,
+        match=f"^{re.escape(str(checkpoint))} is not a checkpoint .*: its entries are compressed",
+    ):
+        train(make_cfg(*TINY, more, "selfplay=naive", "selfplay.size=3"), trained, resume_overrides=[more])
 
 
 # ---------------------------------------------------------------- case 6: malformed files, one clear error
