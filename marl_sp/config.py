@@ -254,14 +254,15 @@ def _target(node: Any) -> Any:
 
 #: The groups of a configuration: mappings (or null) in any stored one.
 GROUPS = ("algo", "env", "model", "selfplay", "logger", "collector")
-#: Keys within groups that the readers of a stored configuration (report, evaluate) use, and their types.
-READ_KEYS = {"env.name": str, "algo.name": str, "algo.frames_per_batch": int}
+#: Keys within groups that the readers of a stored configuration (report, evaluate) use, and their types
+#: (each may be missing but ``env.name``).
+READ_KEYS = {"env.name": str, "algo.name": str | None, "algo.frames_per_batch": int | None}
 
 
 def check_stored_config(config: Any) -> None:
     """The shape of a stored configuration (run.json's, a Hydra config's, a checkpoint's) before anything
     reads it: a mapping whose groups are mappings, and whose top-level keys, self-play keys and
-    ``READ_KEYS`` are of their types (each may be missing); a ValueError names the key and the value.
+    ``READ_KEYS`` are of their types; a ValueError names the key and the value.
 
     Values are taken as written: an interpolation (``${...}``) is a string, of the wrong type where a
     number is due; ``check_uninterpolated`` refuses them all where a configuration is built."""
@@ -275,7 +276,7 @@ def check_stored_config(config: Any) -> None:
     check_node(config.get("selfplay") or {}, SelfPlaySettings, "selfplay.")
     for dotted, expected in READ_KEYS.items():
         group, key = dotted.split(".")
-        check_value(dotted, (config.get(group) or {}).get(key), expected | None)
+        check_value(dotted, (config.get(group) or {}).get(key), expected)
 
 
 def check_uninterpolated(node: Any, path: str = "") -> None:

@@ -388,16 +388,15 @@ class RunDir:
             raise RunDirError(f"{self.status_file} is not JSON ({err})") from None
         if not isinstance(status, dict):
             raise RunDirError(f"{self.status_file} is not a mapping but {type(status).__name__}")
-        fields = {"state": (*STATES, None), "iterations": int, "config": dict, "error": str, "signal": str}
-        for key, allowed in fields.items():
-            value = status.get(key)
-            ok = (
-                value in allowed
-                if isinstance(allowed, tuple)
-                else value is None or isinstance(value, allowed)
-            )
-            if not ok or isinstance(value, bool):
-                raise RunDirError(f"{self.status_file}: {key}={value!r} is not what run.json holds")
+        from marl_sp.config import check_value
+
+        try:
+            for key, expected in {"iterations": int, "config": dict, "error": str, "signal": str}.items():
+                check_value(key, status.get(key), expected | None)
+        except ValueError as err:
+            raise RunDirError(f"{self.status_file}: {err}") from None
+        if status.get("state") not in (*STATES, None):
+            raise RunDirError(f"{self.status_file}: state={status['state']!r}: choices: {list(STATES)}")
         return status
 
     # ------------------------------------------------------------------ logs
@@ -716,7 +715,7 @@ def _cell(cell: str) -> float:
 def _read_config(run_dir: RunDir) -> tuple[Any, Path]:
     """The run's configuration as data, and the file it is from: the Hydra config of its job, as written
     (an interpolation stays a string: resolving one may read an environment variable), or else its
-    checkpoint's. Nothing in it is built here."""
+    checkpoint's; a run dir with neither is a ``RunDirError``. Nothing in it is built here."""
     from omegaconf import OmegaConf
 
     path = run_dir.hydra_config
@@ -730,10 +729,11 @@ def _read_config(run_dir: RunDir) -> tuple[Any, Path]:
             raise RunDirError(f"{path} cannot be read as a configuration ({type(err).__name__})") from None
         check_depth(config, path)
         return config, path
-    try:
+    if run_dir.checkpoint.exists():
         return load_checkpoint(run_dir.checkpoint, root=run_dir.path)["config"], run_dir.checkpoint
-    except (CheckpointError, FileNotFoundError):
-        return {}, run_dir.checkpoint
+    raise RunDirError(
+        f"{run_dir.path} holds no configuration (in run.json, .hydra/config.yaml or a checkpoint)"
+    )
 
 
 def _planned(config: dict[str, Any]) -> int | None:

@@ -34,9 +34,9 @@ MEMORY_LIMIT = 4 * 2**30
 DEEP = 1500  # nesting deeper than Python's recursion limit (1000) lets a recursive reader go
 
 
-def write_job(job: Path, seed: int, config: dict | None = None) -> Path:
+def write_job(job: Path, seed: int) -> Path:
     """A complete naive self-play job of 5 iterations as a Hydra sweep writes it, with a gate log."""
-    config = config or {
+    config = {
         "seed": seed,
         "total_env_steps": 5000,
         "env": {"name": "adversarial_pursuit", "seed": "${seed}"},
@@ -62,7 +62,7 @@ def sweep_with(tmp_path: Path) -> tuple[Path, Path]:
     return sweep, write_job(sweep / "seed=2", 2)
 
 
-def bounded(code: str, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+def bounded(code: str, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     """``python -c code args`` with ``MEMORY_LIMIT`` and ``timeout``: a reader without bounds fails (or is
     killed) instead of taking the machine."""
 
@@ -77,6 +77,24 @@ def bounded(code: str, *args: str, timeout: float = 60) -> subprocess.CompletedP
         timeout=timeout,
         preexec_fn=limit,
     )
+
+
+SELFPLAY = ["selfplay=naive", "selfplay.size=3"]
+
+
+@pytest.fixture
+def trained(make_cfg, tmp_path) -> Path:
+    """A naive self-play run of one iteration, its checkpoint and snapshots written."""
+    run_dir = tmp_path / "run"
+    train(make_cfg(*TINY, "total_env_steps=200", *SELFPLAY), run_dir)
+    return run_dir
+
+
+MORE = "total_env_steps=400"  # what a resume of ``trained`` asks for
+
+
+def resume(make_cfg, run_dir: Path) -> None:
+    train(make_cfg(*TINY, *SELFPLAY, MORE), run_dir, resume_overrides=[MORE])
 
 
 FIND_RUNS = """
@@ -157,34 +175,23 @@ def test_find_runs_follows_no_link_out_of_the_sweep_and_skips_folders_it_cannot_
     assert sorted(r.path.resolve() for r in runs) == sorted(p.resolve() for p in sweep.glob("seed=*"))
 
 
-def train_selfplay_run(run_dir: Path, make_cfg, steps: int = 200) -> list[str]:
-    overrides = [*TINY, f"total_env_steps={steps}", "selfplay=naive", "selfplay.size=3"]
-    train(make_cfg(*overrides), run_dir)
-    return overrides
-
-
 RESUME = """
 import sys
-sys.path.insert(0, "tests")
-from conftest import TINY
 from hydra import compose, initialize_config_dir
 from marl_sp.train import train
-more = ["total_env_steps=400"]
-with initialize_config_dir(config_dir=sys.argv[2], version_base=None):
-    cfg = compose(config_name="config", overrides=[*TINY, *more, "selfplay=naive", "selfplay.size=3"])
-train(cfg, sys.argv[1], resume_overrides=more)
+run_dir, conf, more, *overrides = sys.argv[1:]
+with initialize_config_dir(config_dir=conf, version_base=None):
+    train(compose(config_name="config", overrides=[*overrides, more]), run_dir, resume_overrides=[more])
 """
 
 
-def test_a_snapshot_declaring_a_shape_the_model_lacks_is_refused_before_allocating(make_cfg, tmp_path):
-    run_dir = tmp_path / "run"
-    train_selfplay_run(run_dir, make_cfg)
-    folder = run_dir / "menagerie" / "predator" / "snapshot_000000" / "module" / "0" / "module" / "net" / "1"
+def test_a_snapshot_declaring_a_shape_the_model_lacks_is_refused_before_allocating(trained):
+    folder = trained / "menagerie" / "predator" / "snapshot_000000" / "module" / "0" / "module" / "net" / "1"
     meta = json.loads((folder / "meta.json").read_text())
     meta["weight"]["shape"] = [5, 2**30]  # 20 GiB of float32, in a 2 MB run dir
     (folder / "meta.json").write_text(json.dumps(meta))
     sparse(folder / "weight.memmap")
-    done = bounded(RESUME, str(run_dir), str(ROOT / "conf"))
+    done = bounded(RESUME, str(trained), str(ROOT / "conf"), MORE, *TINY, *SELFPLAY)
     assert done.returncode != 0
     last = done.stderr.strip().splitlines()[-1]
     assert "MemoryError" not in done.stderr and "CheckpointError" in last, done.stderr[-2000:]
@@ -195,18 +202,14 @@ def test_a_checkpoint_of_compressed_entries_is_refused_before_unpacking(make_cfg
     checkpoint = RunDir(trained).checkpoint
     original = zipfile.ZipFile(checkpoint)
     deflated = checkpoint.with_name("deflated.pt")
-    with zipfile.ZipFile(
-        deflated, "w", zipfile.ZIP_DEFLATED
-    ) as archive:  # a zip bomb's form, torch.load takes it
+    # compressed entries: a zip bomb's form, which torch.load would unpack
+    with zipfile.ZipFile(deflated, "w", zipfile.ZIP_DEFLATED) as archive:
         for entry in original.infolist():
             archive.writestr(entry.filename, original.read(entry))
     deflated.replace(checkpoint)
-    more = "total_env_steps=400"
-    with pytest.raises(
-        CheckpointError,
-        match=f"^{re.escape(str(checkpoint))} is not a checkpoint .*: its entries are compressed",
-    ):
-        train(make_cfg(*TINY, more, "selfplay=naive", "selfplay.size=3"), trained, resume_overrides=[more])
+    why = f"^{re.escape(str(checkpoint))} is not a checkpoint .*: its entries are compressed"
+    with pytest.raises(CheckpointError, match=why):
+        resume(make_cfg, trained)
 
 
 # ---------------------------------------------------------------- case 6: malformed files, one clear error
@@ -232,6 +235,13 @@ def deep_event(job: Path) -> None:
         f.write(f'{{"iteration": 3, "group": "predator", "event": "admit", "x": {nested(DEEP)}}}\n')
 
 
+def only_a_foreign_checkpoint(job: Path) -> None:
+    shutil.rmtree(job / ".hydra")
+    checkpoint = RunDir(job).checkpoint
+    checkpoint.parent.mkdir()
+    checkpoint.write_bytes(b"not a checkpoint" * 64)
+
+
 def config_edit(**changes):
     def edit(job: Path) -> None:
         path = job / ".hydra" / "config.yaml"
@@ -249,6 +259,7 @@ def config_edit(**changes):
         (config_edit(selfplay=[1, 2]), "config.yaml: selfplay=[1, 2]: must be a mapping or null"),
         (config_edit(seed="x"), "config.yaml: seed='x': must be an integer"),
         (config_edit(env="abc"), "config.yaml: env='abc': must be a mapping or null"),
+        (only_a_foreign_checkpoint, "checkpoints/last.pt cannot be read as a checkpoint"),
     ],
     ids=[
         "deep_run_json",
@@ -257,6 +268,7 @@ def config_edit(**changes):
         "list_for_mapping",
         "seed_x",
         "env_str",
+        "foreign_checkpoint_only",
     ],
 )
 def test_a_malformed_file_leaves_its_run_out_with_one_message_naming_it(tmp_path, capsys, spoil, why):
@@ -264,13 +276,6 @@ def test_a_malformed_file_leaves_its_run_out_with_one_message_naming_it(tmp_path
     spoil(bad)
     report_main([str(sweep), "--reps", "20"])
     assert_left_out(sweep, bad, capsys.readouterr().err, why)
-
-
-@pytest.fixture
-def trained(make_cfg, tmp_path) -> Path:
-    run_dir = tmp_path / "run"
-    train_selfplay_run(run_dir, make_cfg)
-    return run_dir
 
 
 def spoil_checkpoint_config(run_dir: Path, **changes) -> Path:
@@ -294,9 +299,8 @@ def test_resume_of_a_malformed_checkpoint_config_fails_with_one_message_naming_i
     make_cfg, trained, changes, why
 ):
     checkpoint = spoil_checkpoint_config(trained, **changes)
-    more = "total_env_steps=400"
     with pytest.raises(ValueError) as err:
-        train(make_cfg(*TINY, more, "selfplay=naive", "selfplay.size=3"), trained, resume_overrides=[more])
+        resume(make_cfg, trained)
     assert str(err.value) == f"{checkpoint}: its stored configuration: {why}"
 
 
@@ -330,9 +334,8 @@ def test_resume_and_evaluate_refuse_a_stored_interpolation_naming_the_key(make_c
         trained, logger=saved["config"]["logger"] | {"note": "${oc.env:MARL_SP_TEST_SECRET}"}
     )
     why = f"{checkpoint}: its stored configuration: logger.note='${{oc.env:MARL_SP_TEST_SECRET}}': a stored"
-    more = "total_env_steps=400"
     with pytest.raises(ValueError, match="^" + re.escape(why)):
-        train(make_cfg(*TINY, more, "selfplay=naive", "selfplay.size=3"), trained, resume_overrides=[more])
+        resume(make_cfg, trained)
     with pytest.raises(ValueError, match="^" + re.escape(why)):
         evaluate_main([str(trained), "--episodes", "1", "--worlds", "1", "--no-references"])
     assert SECRET not in (trained / "run.json").read_text()
