@@ -36,7 +36,7 @@ from marl_sp.run import (
     inside,
     markdown_text,
     output_root,
-    read_jsonl,
+    read_events,
     selfplay_sizes,
     usable_runs,
     write_text,
@@ -305,8 +305,8 @@ GATE_FIELDS = (
 
 def gate_events(run: Run) -> list[dict[str, Any]]:
     """The admit, reject and evict events of a run's ``menagerie.jsonl`` (none for a baseline)."""
-    records, _ = read_jsonl(RunDir(run.path).menagerie_log)
-    return [r for r in records if r.get("event") in ("admit", "reject", "evict")]
+    records = read_events(RunDir(run.path).menagerie_log, run.path)
+    return [r for r in records if r["event"] in ("admit", "reject", "evict")]
 
 
 def _steps_at(run: Run, iteration: int) -> float:

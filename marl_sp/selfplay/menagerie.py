@@ -42,13 +42,18 @@ class Snapshot:
 class Menagerie:
     """At most ``capacity`` snapshots of one group's policy, oldest first; their folders in ``directory``,
     which lies in the run dir ``run_dir`` (default: ``directory`` itself), outside of which nothing is
-    written or deleted (``marl_sp.run.inside``)."""
+    written or deleted (``marl_sp.run.inside``).
+
+    ``template``: the parameters of the policy (``TensorDict.from_module``); a snapshot folder read back
+    must hold exactly its fields, dtypes and shapes (a stranger's folder may declare any).
+    """
 
     def __init__(
         self,
         capacity: int,
         directory: str | os.PathLike | None = None,
         run_dir: str | os.PathLike | None = None,
+        template: TensorDictBase | None = None,
     ) -> None:
         if not isinstance(capacity, int) or capacity < 1:
             raise ValueError(
@@ -57,6 +62,7 @@ class Menagerie:
         self.capacity = capacity
         self.directory = Path(directory) if directory is not None else None
         self.run_dir = run_dir if run_dir is not None else self.directory
+        self.template = template
         self.members: list[Snapshot] = []
         self.next_id = 0
 
@@ -109,7 +115,7 @@ class Menagerie:
 
     def read(self, meta: dict[str, Any]) -> Snapshot:
         """A snapshot from its folder and metadata (as ``Snapshot.meta`` gives it)."""
-        params = read_tensors(self._folder(meta["id"])).lock_()
+        params = read_tensors(self._folder(meta["id"]), like=self.template).lock_()
         reward = math.nan if meta["reward"] is None else float(meta["reward"])
         return Snapshot(meta["id"], meta["iteration"], reward, params, dict(meta["ratings"]))
 
