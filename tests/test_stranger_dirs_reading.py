@@ -25,7 +25,7 @@ from conftest import TINY
 from omegaconf import OmegaConf
 
 from marl_sp.report import main as report_main
-from marl_sp.run import CheckpointError, RunDir, find_runs
+from marl_sp.run import CheckpointError, RunDir, find_runs, markdown_text
 from marl_sp.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -110,7 +110,7 @@ def assert_left_out(sweep: Path, bad: Path, err: str, why: str) -> None:
     assert "- runs: 2 in 1 groups" in summary
     assert f"warning: {bad}: unreadable: " in err and why in err
     left_out = [line for line in summary.splitlines() if line.startswith(f"- left out: `{bad}`")]
-    assert len(left_out) == 1 and why in left_out[0], summary
+    assert len(left_out) == 1 and markdown_text(why) in left_out[0], summary  # escaped as Markdown
 
 
 # ---------------------------------------------------------------- case 5: files that hang or exhaust memory
