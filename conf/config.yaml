@@ -22,6 +22,16 @@ collector:
   num_workers: 1            # processes stepping the worlds (TorchRL's MultiSyncCollector when > 1)
 
 hydra:
+  # .hydra/ (the command's config, overrides, Hydra's own) is written by the run once it holds the run dir's
+  # lock and the run dir accepts it (marl_sp.train.main), not by Hydra before: a refused writer changes nothing
+  output_subdir: null
+  job_logging:
+    handlers:
+      file:
+        delay: true  # <job>.log only once something is logged: not by a writer refused at the lock
+  callbacks:
+    sweep_outcomes:  # a sweep: a signal stops every job cleanly; each job's outcome; exit 75 if one stopped
+      _target_: marl_sp.sweep.SweepOutcomes
   run:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${selfplay.name}_s${seed}
   sweep:
@@ -31,4 +41,4 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [experiment, progress, logger, logger.mode, hydra/launcher, hydra.launcher.n_jobs, torch_threads]
+        exclude_keys: [progress, logger, logger.mode, hydra/launcher, hydra.launcher.n_jobs, torch_threads]

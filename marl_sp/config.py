@@ -264,8 +264,19 @@ RESUMABLE = (
 )
 
 
-def resumed_config(saved: dict, cfg: DictConfig, overrides: list[str]) -> DictConfig:
-    """A checkpoint's configuration, with the keys the user overrode taken from the composed ``cfg``."""
+#: What the trainer writes into a run's config (``record_derived``): derived from other keys, no setting.
+DERIVED = ("env.num_envs", "env.return_state")
+
+
+def resumed_config(
+    saved: dict, cfg: DictConfig, overrides: list[str] | None, run_dir: object = "the run dir"
+) -> DictConfig:
+    """A checkpoint's configuration, with the keys the user overrode taken from the composed ``cfg``.
+
+    ``overrides`` None: ``cfg`` is a command run again into ``run_dir`` (not ``resume=``). It continues the
+    run only if it asks for the same run: every key but the ``RESUMABLE`` ones (which it sets) and the
+    ``DERIVED`` ones as saved; otherwise an error names each key that differs, with both values.
+    """
     from marl_sp.selfplay.roles import upgrade_role_config
 
     check_targets(saved)
@@ -276,8 +287,28 @@ def resumed_config(saved: dict, cfg: DictConfig, overrides: list[str]) -> DictCo
         smoothing = (saved.get("env") or {}).get("num_envs") or RunSettings.metrics_smoothing_episodes
         saved = {**saved, "metrics_smoothing_episodes": smoothing}
     resumed = OmegaConf.create(saved)
-    for override in overrides:
-        key = override.split("=", 1)[0].lstrip("+~")
+    if overrides is None:
+        new = OmegaConf.to_container(cfg, resolve=True)
+        old_values, new_values = _flat(saved), _flat(new)
+        differ = [
+            k
+            for k in sorted(set(old_values) | set(new_values))
+            if old_values.get(k, _ABSENT) != new_values.get(k, _ABSENT)
+            and k.split(".")[0] not in RESUMABLE
+            and k not in DERIVED
+        ]
+        if differ:
+            changes = ", ".join(
+                f"{k}: {old_values.get(k, _ABSENT)!r} -> {new_values.get(k, _ABSENT)!r}" for k in differ
+            )
+            raise ValueError(
+                f"{run_dir} holds a run with other settings ({changes}); the same command as that run's "
+                f"continues it (or resume={run_dir}), another run dir starts a new run"
+            )
+        keys = [k for k in RESUMABLE if k in new]
+    else:
+        keys = [o.split("=", 1)[0].lstrip("+~") for o in overrides]
+    for key in keys:
         if key.split(".")[0].split("/")[0] not in RESUMABLE:
             raise ValueError(
                 f"a resumed run keeps its configuration; {key!r} cannot change (can: {list(RESUMABLE)})"
@@ -285,6 +316,21 @@ def resumed_config(saved: dict, cfg: DictConfig, overrides: list[str]) -> DictCo
         key = key.replace("/", ".")  # a group choice (logger=wandb) brings the whole group
         OmegaConf.update(resumed, key, OmegaConf.select(cfg, key), merge=False)
     return resumed
+
+
+class _Absent:
+    def __repr__(self) -> str:
+        return "(absent)"
+
+
+_ABSENT = _Absent()
+
+
+def _flat(node: Any, prefix: str = "") -> dict[str, Any]:
+    """A nested mapping as {dotted key: value}; lists and empty mappings are values."""
+    if not isinstance(node, dict) or not node:
+        return {prefix[:-1]: node}
+    return {k: v for key, value in node.items() for k, v in _flat(value, f"{prefix}{key}.").items()}
 
 
 def check_selfplay(cfg: DictConfig, selfplay: dict, train_groups: list[str]) -> None:

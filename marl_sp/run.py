@@ -6,7 +6,8 @@ it", "who may write it", "how far did it get" and "what of it can be trusted":
 - ``RunDir.writing()`` holds an exclusive lock (``filelock``) for the whole time a process writes there; a
   second writer fails at once, naming the holder's pid and host. The kernel drops the lock of a process
   that dies, so a killed run's lock is simply taken over. Taking it also deletes the temporary files a
-  killed writer left (``.*.tmp``).
+  killed writer left (``.*.tmp``). A lock file deleted or replaced under its writer would let a second
+  writer in: the writer checks it before each iteration's writes (``check_lock``) and stops.
 - ``atomic_path`` is the one way anything here is written: into a temporary name next to the target,
   flushed, then renamed over it, so a kill at any moment leaves the old version or the new one.
 - ``RunDir.truncate_logs`` cuts every log (``metrics.csv``, ``menagerie.jsonl``) back to a checkpoint's
@@ -51,6 +52,10 @@ STATES = ("running", "complete", "stopped", "crashed")
 
 class RunDirLocked(RuntimeError):
     """Another process is writing in this run dir."""
+
+
+class LockLost(RuntimeError):
+    """The lock file of the run dir this process writes was deleted or replaced: another writer may be in."""
 
 
 class CheckpointError(RuntimeError):
@@ -161,6 +166,7 @@ class RunDir:
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
+        self._held: tuple[int, int] | None = None  # (device, inode) of the lock file while writing()
 
     # ------------------------------------------------------------------ layout
     @property
@@ -210,7 +216,8 @@ class RunDir:
             raise RunDirLocked(
                 f"{self.path} is being written by another run (pid {holder.get('pid', '?')} on host "
                 f"{holder.get('host', '?')}, since {holder.get('since', '?')}); wait for it to end, or "
-                "choose another run dir"
+                f"choose another run dir. Do not delete {self.lock_file.name} while that run lives: a second "
+                "writer would mix its logs and checkpoints with the first one's"
             ) from None
         try:
             # the holder's name in the lock file itself: the one file a second writer can trust to be
@@ -218,10 +225,30 @@ class RunDir:
             owner = {"pid": os.getpid(), "host": socket.gethostname(), "since": _now()}
             with open(self.lock_file, "w") as f:
                 f.write(json.dumps(owner))
+                held = os.fstat(f.fileno())
+            self._held = (held.st_dev, held.st_ino)
             self.remove_leftovers()
             yield self
         finally:
+            self._held = None
             lock.release()
+
+    def check_lock(self) -> None:
+        """Fail (``LockLost``) unless the lock file this process took in ``writing()`` is still in place.
+
+        flock locks an inode, not a name: once the file is deleted or replaced, a second writer can take a
+        lock on a new file of the same name. One ``stat``, cheap enough before every iteration's writes.
+        """
+        try:
+            now = os.stat(self.lock_file)
+        except FileNotFoundError:
+            now = None
+        if self._held is None or now is None or (now.st_dev, now.st_ino) != self._held:
+            raise LockLost(
+                f"{self.lock_file} was deleted or replaced while this process was writing {self.path}: "
+                "another run may be writing there now, so this one stops without writing again (its last "
+                f"checkpoint stays). Never delete {self.lock_file.name} of a live run"
+            )
 
     def is_being_written(self) -> bool:
         """Whether some process holds the run dir's lock now."""

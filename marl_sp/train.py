@@ -5,6 +5,8 @@ current shared policy, record the episodes that ended, and let each training gro
 Episode statistics are moving means over the last ``metrics_smoothing_episodes`` episodes (RLlib's), with
 the episodes that ended in the iteration alone in ``<statistic>_iter`` columns.
 Metrics go to ``metrics.csv`` (and wandb), checkpoints to ``checkpoints/last.pt`` in the run dir.
+In a sweep (``-m``) a job stopped by a signal returns like a finished one; the sweep's parent
+(``marl_sp.sweep``) says what became of each job and sets the exit status.
 """
 
 from __future__ import annotations
@@ -20,11 +22,12 @@ from pathlib import Path
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torchrl.checkpoint import GlobalRNGState, StopOnSignal
 from tqdm import tqdm
 
-from marl_sp import CONF_DIR
+from marl_sp import CONF_DIR, sweep
 from marl_sp.collect import BatchCollector
 from marl_sp.config import build, check_config, check_selfplay, resolve_train_groups, resumed_config
 from marl_sp.envs.stats import EpisodeStats, mean_records
@@ -32,7 +35,7 @@ from marl_sp.envs.tasks import Task, make_task
 from marl_sp.loggers import CSVLogger
 from marl_sp.models import ModelFactory
 from marl_sp.ppo import GroupLearner, PPOSettings, as_fragments
-from marl_sp.run import EXIT_STOPPED, RunDir
+from marl_sp.run import EXIT_STOPPED, LockLost, RunDir, write_text
 from marl_sp.selfplay.selfplay import collection_policy, make_selfplay
 from marl_sp.updates import parallel_by_default, update_groups
 
@@ -49,19 +52,45 @@ class BudgetMet(ValueError):
     """A resumed run that has nothing left to do."""
 
 
-def train(cfg: DictConfig, run_dir: str | Path, resume_overrides: list[str] | None = None) -> dict:
+class StopRequest(StopOnSignal):
+    """A stop asked for by a signal to this process, or by the sweep's stop file (``marl_sp.sweep``: a
+    signal to the sweep's parent process)."""
+
+    def __init__(self, signals: tuple[int, ...], stop_file: Path | None = None) -> None:
+        super().__init__(signals)
+        self.stop_file = stop_file
+
+    @property
+    def requested(self) -> bool:
+        if self.signal_name is None and self.stop_file is not None:
+            self.signal_name = sweep.stop_reason(self.stop_file)
+        return self.signal_name is not None
+
+
+def train(
+    cfg: DictConfig,
+    run_dir: str | Path,
+    resume_overrides: list[str] | None = None,
+    *,
+    stop_file: Path | None = None,
+    hydra_files: dict[str, str] | None = None,
+) -> dict:
     """Train per ``cfg`` in ``run_dir``; the last metrics row.
 
     If ``run_dir`` holds a checkpoint, the run resumes from it with its own saved configuration; the keys
-    named by ``resume_overrides`` (command-line overrides, e.g. a larger ``total_env_steps``) take their
-    values from ``cfg``, and only ``RESUMABLE`` ones may. The run dir is locked for the whole run.
-    SIGTERM or SIGINT stop the run after the iteration under way, with a checkpoint (``RunStopped``).
+    named by ``resume_overrides`` (``resume=``'s command-line overrides, e.g. a larger
+    ``total_env_steps``) take their values from ``cfg``, and only ``RESUMABLE`` ones may. Without
+    ``resume_overrides`` (a command run again into its run dir) the run continues only if ``cfg`` asks
+    for the same run, else an error names the keys that differ. The run dir is locked for the whole run,
+    and nothing is written there before the lock is held and the run accepted: ``hydra_files`` (Hydra's
+    record of the command, name: text) go to ``.hydra/`` then. SIGTERM or SIGINT, or ``stop_file``
+    appearing, stop the run after the iteration under way, with a checkpoint (``RunStopped``).
     """
     run = RunDir(run_dir)
     with run.writing():
         saved = run.load_checkpoint() if run.checkpoint.exists() else None
         if saved is not None:
-            cfg = resumed_config(saved["config"], cfg, resume_overrides or [])
+            cfg = resumed_config(saved["config"], cfg, resume_overrides, run.path)
         check_config(cfg)
         algo = build(cfg.algo)
         iterations = math.ceil(cfg.total_env_steps / algo.frames_per_batch)
@@ -71,10 +100,14 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_overrides: list[str] | No
                 f"({saved['counters']['env_steps']} env steps, iteration {saved['iteration']} of "
                 f"{iterations}); to train on, resume with a larger total_env_steps"
             )
-        return _train(cfg, run, saved, algo, iterations)
+        for name, text in (hydra_files or {}).items():
+            write_text(run.path / ".hydra" / name, text)
+        return _train(cfg, run, saved, algo, iterations, stop_file)
 
 
-def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: int) -> dict:
+def _train(
+    cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: int, stop_file: Path | None
+) -> dict:
     """Build, restore, loop, save."""
     if cfg.torch_threads:
         torch.set_num_threads(int(cfg.torch_threads))
@@ -113,7 +146,7 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
     loggers = [CSVLogger(run.metrics)] + _extra_loggers(cfg, config, run.path, saved)
 
     def status(state: str, **fields) -> None:
-        # the config too: Hydra rewrites .hydra/ before any lock is taken, even for a writer refused later
+        # the config too: what ran, for report and evaluate
         run.write_status(
             state, iteration=counters["iteration"], iterations=iterations, config=config, **fields
         )
@@ -145,11 +178,12 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
     batches = iter(collector)
     status("running")
     try:
-        with StopOnSignal(stop_signals()) as stop:
+        with StopRequest(stop_signals(), stop_file) as stop:
             while counters["iteration"] < iterations:
                 t0 = time.perf_counter()
                 batch = next(batches)
                 t1 = time.perf_counter()
+                run.check_lock()  # before this iteration's first write (the menagerie's)
                 ended = stats.update(batch)
                 recent.extend(ended)
                 # the gate's view of the policy that collected, and which snapshot played, before a new draw
@@ -164,6 +198,7 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
                 for g in train_groups:  # before the next collection samples, before a checkpoint keeps them
                     learners[g].check_finite(fragments)
                 t2 = time.perf_counter()
+                run.check_lock()  # again after the update: the logs and the checkpoint
 
                 counters["iteration"] += 1
                 for sp in selfplay.values():
@@ -196,6 +231,8 @@ def _train(cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: i
                     status("stopped", signal=stop.signal_name)
                     raise RunStopped(stop.signal_name, counters["iteration"], run.checkpoint)
         status("complete")
+    except LockLost:  # another writer may be in: run.json is no longer this process's to write
+        raise
     except (RunStopped, KeyboardInterrupt):  # KeyboardInterrupt: a second signal, mid-iteration
         if not isinstance(sys.exc_info()[1], RunStopped):
             status("stopped", signal="a second signal, mid-iteration")
@@ -310,18 +347,32 @@ def progress_fields(row: dict, task: Task) -> dict:
 
 @hydra.main(version_base=None, config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> None:
-    run_dir = Path(cfg.resume) if cfg.resume else Path(HydraConfig.get().runtime.output_dir)
+    hydra_cfg = HydraConfig.get()
+    output_dir = Path(hydra_cfg.runtime.output_dir)
+    run_dir = Path(cfg.resume) if cfg.resume else output_dir
     run = RunDir(run_dir)
+    in_sweep = hydra_cfg.mode == RunMode.MULTIRUN
+    stop_file = sweep.stop_file(hydra_cfg.sweep.dir) if in_sweep else None
+    if stop_file is not None and (reason := sweep.stop_reason(stop_file)):
+        print(f"not started: the sweep was stopped ({reason}); run it again to run this job", file=sys.stderr)
+        return
     overrides = None
+    # Hydra's record of the command (conf/config.yaml sets hydra.output_subdir: null), written into the
+    # run dir only once its lock is held and the run accepted; a resume= job writes only in its run
+    hydra_files = None
     if cfg.resume:
         if not run.checkpoint.exists():
             raise FileNotFoundError(f"resume={cfg.resume!r}: no checkpoint at {run.checkpoint}")
-        overrides = [
-            o for o in HydraConfig.get().overrides.task if not o.startswith(("resume=", "hydra.", "hydra/"))
-        ]
+        overrides = [o for o in hydra_cfg.overrides.task if not o.startswith(("resume=", "hydra.", "hydra/"))]
+    else:
+        hydra_files = {
+            "config.yaml": OmegaConf.to_yaml(cfg),
+            "hydra.yaml": OmegaConf.to_yaml(HydraConfig.instance().cfg),
+            "overrides.yaml": OmegaConf.to_yaml(hydra_cfg.overrides.task),
+        }
     handlers = {s: signal.getsignal(s) for s in stop_signals()}
     try:
-        row = train(cfg, run_dir, resume_overrides=overrides)
+        row = train(cfg, run_dir, resume_overrides=overrides, stop_file=stop_file, hydra_files=hydra_files)
     except BudgetMet as met:
         if cfg.resume:  # asked to train on: say why there is nothing to do
             raise
@@ -333,7 +384,12 @@ def main(cfg: DictConfig) -> None:
         handler = handlers.get(getattr(signal, stopped.signal_name, None))
         if stopped.signal_name not in ("SIGTERM", "SIGINT") and callable(handler):
             handler(getattr(signal, stopped.signal_name), None)  # submitit: requeue the job, then exit
-        sys.exit(EXIT_STOPPED)
+        if not in_sweep:
+            sys.exit(EXIT_STOPPED)
+        # a sweep's job returns, its state in run.json: its siblings go on, and the sweep's parent sets the
+        # exit status once all are done (loky ends the whole pool when a worker exits)
+        sweep.stopped_job(hydra_cfg.sweep.dir, stopped.signal_name)
+        return
     print(f"\nmetrics:    {run.metrics}\ncheckpoint: {run.checkpoint}")
     if row:
         shown = [m.key for m in make_task(cfg.env).metrics if m.fmt]

@@ -21,16 +21,18 @@ from conftest import TINY
 from tensordict import NonTensorData, TensorDict
 
 from marl_sp.evaluate import main as evaluate_main
+from marl_sp.loggers import CSVLogger
 from marl_sp.run import (
     EXIT_STOPPED,
     CheckpointError,
+    LockLost,
     RunDir,
     RunDirLocked,
     find_runs,
     load_checkpoint,
     read_tensors,
 )
-from marl_sp.train import BudgetMet, train
+from marl_sp.train import BudgetMet, RunStopped, train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -82,6 +84,34 @@ def test_a_second_writer_fails_at_once_naming_the_holder(make_cfg, tmp_path):
     assert iterations(tmp_path) == [1]
 
 
+def test_a_writer_whose_lock_file_is_deleted_stops_before_writing_again(make_cfg, tmp_path, monkeypatch):
+    second: list = []
+    log = CSVLogger.log
+
+    def log_then_let_a_second_writer_in(self, row):
+        log(self, row)
+        if row["iteration"] == 1:
+            (tmp_path / ".lock").unlink()  # what a user clearing a "stale" lock does
+            second.append(RunDir(tmp_path).writing())
+            second[0].__enter__()  # the second writer gets in: the lock file is a new one
+
+    monkeypatch.setattr(CSVLogger, "log", log_then_let_a_second_writer_in)
+    try:
+        with pytest.raises(
+            LockLost, match=r"\.lock was deleted or replaced.*Never delete \.lock of a live run"
+        ):
+            train(make_cfg(*TINY, "total_env_steps=600", "checkpoint_every=1"), tmp_path)
+        assert iterations(tmp_path) == [1], "nothing written after the lock was lost"
+        assert load_checkpoint(tmp_path / "checkpoints" / "last.pt")["iteration"] == 1
+        assert json.loads((tmp_path / "run.json").read_text())["state"] == "running", "not the first's to say"
+        with pytest.raises(RunDirLocked, match=r"Do not delete \.lock while that run lives"):
+            with RunDir(tmp_path).writing():
+                pass
+    finally:
+        if second:
+            second[0].__exit__(None, None, None)
+
+
 def test_taking_the_lock_removes_temporaries_a_killed_writer_left(tmp_path):
     run = RunDir(tmp_path)
     leftovers = [
@@ -99,6 +129,70 @@ def test_taking_the_lock_removes_temporaries_a_killed_writer_left(tmp_path):
     assert not any(p.exists() for p in leftovers)
     assert not (tmp_path / "menagerie" / "predator" / ".snapshot_000003.0a1b2c3d.tmp").exists()
     assert (tmp_path / ".hydra").is_dir(), "Hydra's own folder is no temporary"
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_writer_refused_at_the_lock_changes_nothing_in_the_run_dir_hydra_files_included(make_cfg, tmp_path):
+    hydra_files = {"config.yaml": "seed: 0\n", "overrides.yaml": "- seed=0\n", "hydra.yaml": "hydra: {}\n"}
+    train(make_cfg(*TINY, "total_env_steps=200"), tmp_path, hydra_files=hydra_files)
+    assert (tmp_path / ".hydra" / "overrides.yaml").read_text() == "- seed=0\n"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLD, str(tmp_path)], cwd=ROOT, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        before = snapshot(tmp_path)
+        refused = subprocess.run(
+            [sys.executable, "-m", "marl_sp.train", *TINY, "seed=1", f"hydra.run.dir={tmp_path}"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert refused.returncode != 0 and f"pid {holder.pid}" in refused.stderr, refused.stderr[-3000:]
+        assert snapshot(tmp_path) == before, "every byte in place, .hydra/ and .lock included"
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def stopped_run(make_cfg, run_dir: Path, *overrides: str) -> None:
+    """A run stopped after its first iteration, as a signal leaves it (the sweep's stop file asks it)."""
+    stop = run_dir.parent / "stop"
+    stop.write_text("SIGTERM to the sweep")
+    with pytest.raises(RunStopped):
+        train(make_cfg(*TINY, *overrides), run_dir, stop_file=stop)
+    assert iterations(run_dir) == [1]
+
+
+def test_a_command_into_a_run_dir_of_other_settings_is_refused_naming_each_key(make_cfg, tmp_path):
+    run_dir = tmp_path / "run"
+    stopped_run(make_cfg, run_dir, "selfplay=max_reward")
+    before = snapshot(run_dir)
+    del before[".lock"]  # the lock file names its last holder: the refused command held it a moment
+    other = make_cfg(*TINY, "selfplay=none", "seed=7", "algo.lr=0.5", "env.map_size=30")
+    with pytest.raises(ValueError, match=r"other settings") as refused:
+        train(other, run_dir)
+    for change in (
+        "seed: 0 -> 7",
+        "algo.lr: 0.001 -> 0.5",
+        "env.map_size: 20 -> 30",
+        "selfplay.name: 'max_reward' -> 'none'",
+    ):
+        assert change in str(refused.value)
+    assert {k: v for k, v in snapshot(run_dir).items() if k != ".lock"} == before
+
+
+def test_the_same_command_into_its_stopped_run_dir_resumes_it(make_cfg, tmp_path):
+    run_dir = tmp_path / "run"
+    stopped_run(make_cfg, run_dir)
+    # how it runs may change (torch_threads, progress, ...), as with resume=
+    train(make_cfg(*TINY, "torch_threads=1"), run_dir)
+    assert iterations(run_dir) == [1, 2, 3, 4, 5]
+    assert load_checkpoint(run_dir / "checkpoints" / "last.pt")["config"]["torch_threads"] == 1
 
 
 # ---------------------------------------------------------------- logs
