@@ -3,21 +3,28 @@
 from __future__ import annotations
 
 import csv
+import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from omegaconf import OmegaConf
 
+from marl_sp import sweep as sweeps
 from marl_sp.envs import make_env
 from marl_sp.envs.tasks import make_task
 from marl_sp.evaluate import cross_play, load_policies, play
 from marl_sp.evaluate import main as evaluate_main
 from marl_sp.report import load_runs, summarize
 from marl_sp.report import main as report_main
+from marl_sp.run import EXIT_STOPPED, load_checkpoint, read_csv
+from marl_sp.train import RunStopped, train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -144,11 +151,134 @@ def test_cross_play_diagonal_equals_each_runs_own_match(tmp_path):
 def test_two_collector_workers_train_like_one(make_cfg, tmp_path):
     from conftest import TINY
 
-    from marl_sp.train import train
-
     row = train(make_cfg(*TINY, "total_env_steps=600", "collector.num_workers=2"), tmp_path)
     rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
     assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
     assert row["env_steps"] == 600 and row["predator/sgd_steps"] > 0
     with pytest.raises(ValueError, match="must divide"):
         train(make_cfg(*TINY, "collector.num_workers=3"), tmp_path / "odd")
+
+
+# ---------------------------------------------------------------- sweeps and signals
+
+#: three jobs of 8 iterations, two at a time: the third waits for a free worker
+SIGNAL_SWEEP = [
+    "experiment=smoke",
+    "seed=0,1,2",
+    "total_env_steps=1600",
+    "checkpoint_every=1000",  # no checkpoint before the end but the one a stop writes
+    "hydra/launcher=local",
+    "torch_threads=1",
+]
+
+
+def run_sweep(sweep_dir: Path, wait: bool = True):
+    command = [sys.executable, "-m", "marl_sp.train", "-m", *SIGNAL_SWEEP, f"hydra.sweep.dir={sweep_dir}"]
+    env = {**os.environ, "WANDB_MODE": "offline"}
+    if wait:
+        return subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
+    return subprocess.Popen(
+        command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+
+
+def job_dir(sweep_dir: Path, seed: int) -> Path | None:
+    jobs = [p for p in sweep_dir.glob("*") if f"seed={seed}" in p.name.split(",")]
+    return jobs[0] if jobs else None
+
+
+def done(sweep_dir: Path, seed: int) -> list[int]:
+    job = job_dir(sweep_dir, seed)
+    header, rows, _ = read_csv(job / "metrics.csv") if job else ([], [], False)
+    return [int(float(r[header.index("iteration")])) for r in rows]
+
+
+def state(sweep_dir: Path, seed: int) -> str:
+    return json.loads((job_dir(sweep_dir, seed) / "run.json").read_text())["state"]
+
+
+def wait_until(proc: subprocess.Popen, condition, timeout: float = 300) -> bool:
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        if condition():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def stopped_cleanly(sweep_dir: Path, seed: int) -> int:
+    """The iteration a job stopped at, after checking that its checkpoint and its log agree."""
+    at = load_checkpoint(job_dir(sweep_dir, seed) / "checkpoints" / "last.pt")["iteration"]
+    assert (
+        state(sweep_dir, seed) == "stopped"
+        and 1 <= at < 8
+        and done(sweep_dir, seed) == list(range(1, at + 1))
+    )
+    return at
+
+
+@pytest.mark.slow
+def test_a_signal_to_one_sweep_job_stops_it_alone_and_the_same_sweep_resumes_it(tmp_path):
+    sweep_dir = tmp_path / "sweep"
+    proc = run_sweep(sweep_dir, wait=False)
+    assert wait_until(proc, lambda: len(done(sweep_dir, 0)) >= 2), proc.communicate()[1][-3000:]
+    os.kill(json.loads((job_dir(sweep_dir, 0) / ".lock").read_text())["pid"], signal.SIGTERM)
+    out, err = proc.communicate(timeout=600)
+    assert proc.returncode == EXIT_STOPPED, err[-3000:]
+    at = stopped_cleanly(sweep_dir, 0)
+    for seed in (1, 2):  # its sibling, and the job queued behind them, go on
+        assert state(sweep_dir, seed) == "complete" and done(sweep_dir, seed) == list(range(1, 9))
+    assert f"{job_dir(sweep_dir, 0).name}: stopped by SIGTERM at iteration {at} of 8" in out
+    assert f"{job_dir(sweep_dir, 1).name}: complete: iteration 8 of 8" in out
+
+    again = run_sweep(sweep_dir)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert done(sweep_dir, 0) == list(range(1, 9)) and state(sweep_dir, 0) == "complete"
+    assert again.stderr.count("complete, skipped") == 2
+
+
+@pytest.mark.slow
+def test_a_signal_to_the_sweep_stops_every_job_cleanly_and_the_same_sweep_finishes_them(tmp_path):
+    sweep_dir = tmp_path / "sweep"
+    proc = run_sweep(sweep_dir, wait=False)
+    assert wait_until(proc, lambda: done(sweep_dir, 0) and done(sweep_dir, 1)), proc.communicate()[1][-3000:]
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=600)
+    assert proc.returncode == EXIT_STOPPED, err[-3000:]
+    for seed in (0, 1):
+        at = stopped_cleanly(sweep_dir, seed)
+        assert (
+            f"{job_dir(sweep_dir, seed).name}: stopped by SIGTERM to the sweep at iteration {at} of 8" in out
+        )
+    assert done(sweep_dir, 2) == [] and "not started: the sweep was stopped" in err
+
+    again = run_sweep(sweep_dir)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert all(done(sweep_dir, seed) == list(range(1, 9)) for seed in (0, 1, 2))
+
+
+def test_the_sweep_parent_on_a_signal_stops_its_jobs_then_says_what_became_of_each(
+    make_cfg, tmp_path, capsys
+):
+    from conftest import TINY
+
+    sweep_dir = tmp_path / "sweep"
+    stop_file = sweeps.stop_file(sweep_dir)
+    outcomes = sweeps.SweepOutcomes()
+    config = OmegaConf.create({"hydra": {"sweep": {"dir": str(sweep_dir)}}})
+    outcomes.on_multirun_start(config)
+    try:
+        os.kill(os.getpid(), signal.SIGTERM)  # to the sweep's parent: it asks every job to stop
+        with pytest.raises(RunStopped, match="SIGTERM to the sweep after iteration 1"):
+            train(make_cfg(*TINY), sweep_dir / "seed=0", stop_file=stop_file)  # a job (in any process)
+    finally:
+        with pytest.raises(SystemExit) as ended:
+            outcomes.on_multirun_end(config)
+    assert ended.value.code == EXIT_STOPPED
+    out = capsys.readouterr().out
+    assert "seed=0: stopped by SIGTERM to the sweep at iteration 1 of 5" in out
+    assert "the same command again resumes the stopped jobs" in out
+    outcomes.on_multirun_start(config)  # the same sweep again: its jobs run
+    assert not stop_file.exists()
+    with pytest.raises(SystemExit):
+        outcomes.on_multirun_end(config)
