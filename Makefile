@@ -91,7 +91,7 @@ reproduce: install  ## the paper's comparison at CPU scale, into docs/results
 	$(PY) -m marl_sp.train -m experiment=cpu_repro hydra.sweep.dir=$(REPRO_DIR)
 	$(PY) -m marl_sp.report $(REPRO_DIR) --out docs/results
 	$(PY) -m marl_sp.evaluate $(REPRO_DIR) --episodes 2 --out docs/results/evaluation \
-		--gif "$(REPRO_DIR)/seed=0,selfplay=max_reward"
+		--gif "$(REPRO_DIR)/experiment=cpu_repro,seed=0,selfplay=max_reward"
 	@echo "results: docs/results (figures, summary.md/.csv, comparisons.csv, gate.csv) and docs/results/evaluation (cross-play)"
 
 lint: install  ## ruff check and format check
