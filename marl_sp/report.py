@@ -235,15 +235,30 @@ COMPARISON_FIELDS = [
 ]
 
 
+def claims_metrics(runs: list[Run]) -> list[str]:
+    """The metrics the paper's claims are judged on by default: the paper's own (the reward), and those
+    the runs' tasks mark for verdicts (e.g. the current policy's hits), where the runs have them."""
+    marked = [
+        m.key for m in metrics_of(runs).values() if m.verdicts and any(has_metric(r, m.key) for r in runs)
+    ]
+    return [REWARD, *marked]
+
+
 def comparisons(
-    runs: list[Run], claims_metric: str = REWARD, reps: int = evidence.REPS, seed: int = evidence.SEED
+    runs: list[Run],
+    judged: list[str] | None = None,
+    reps: int = evidence.REPS,
+    seed: int = evidence.SEED,
 ) -> list[dict[str, Any]]:
     """The rows of comparisons.csv: for each metric and compared scalar, the probability of improvement
-    of every group over every other (both orders: the second is 1 − the first, CI flipped)."""
+    of every group over every other (both orders: the second is 1 − the first, CI flipped); every scalar
+    the claims read for the ``judged`` metrics (default: ``claims_metrics``), the final value and the AUC
+    for the others."""
+    judged = claims_metrics(runs) if judged is None else judged
     rows = []
     for metric in metrics_of(runs):
         scalars = scalars_of(runs, metric)
-        compared = evidence.SCALARS if metric == claims_metric else COMPARED
+        compared = evidence.SCALARS if metric in judged else COMPARED
         groups = list(scalars)
         for i, x in enumerate(groups):
             for y in groups[i + 1 :]:
@@ -422,7 +437,7 @@ def plot_fig2(runs: list[Run], path: Path) -> Path:
     for i, metric in enumerate(metrics):
         ax = fig.add_subplot(1, len(metrics), i + 1)
         for g, members in groups.items():
-            having = [r for r in members if metric.key in r.metrics]
+            having = [r for r in members if has_metric(r, metric.key)]
             if having:
                 plot_band(ax, having, metric.key, styles[g], f"{g}, n={len(having)} seeds")
         _style(ax, metric.title, metric.ylabel)
@@ -439,7 +454,7 @@ def plot_fig2(runs: list[Run], path: Path) -> Path:
 def plot_fig3(runs: list[Run], path: Path, metric: str = REWARD) -> Path:
     """One panel per group: each trial thin, their mean thick, ±1 std shaded."""
     shown = metrics_of(runs)[metric]
-    groups = {g: [r for r in rs if metric in r.metrics] for g, rs in groups_of(runs).items()}
+    groups = {g: [r for r in rs if has_metric(r, metric)] for g, rs in groups_of(runs).items()}
     groups = {g: rs for g, rs in groups.items() if rs}
     styles = _styles(list(groups))
     ncols = min(3, len(groups))
@@ -611,16 +626,16 @@ def markdown_summary(
     rows: list[dict[str, Any]],
     sweep_dir: Path,
     left_out: list[Run] | None = None,
-    claims: list[evidence.Claim] | None = None,
+    claims: dict[str, list[evidence.Claim]] | None = None,
     compared: list[dict[str, Any]] | None = None,
     gate: list[dict[str, Any]] | None = None,
-    claims_metric: str = REWARD,
     reps: int = evidence.REPS,
     seed: int = evidence.SEED,
     min_seeds: int = evidence.MIN_SEEDS,
 ) -> str:
     """summary.md: a header, the runs left out and why, the definitions, the paper's claims with their
-    verdicts, one table per metric, the comparisons of the claims' metric, and the gate's activity. Text
+    verdicts on each metric ``claims`` holds them for, one table per metric, the comparisons on those
+    metrics, and the gate's activity. Text
     from the run dirs (names, paths, errors) is escaped (``markdown_text``): it cannot start a line."""
     lines = [
         f"# Sweep summary: `{markdown_text(sweep_dir)}`",
@@ -651,24 +666,28 @@ def markdown_summary(
         f"kept less than {evidence.COLLAPSE_RETAINED:.2g} of their gain over their first "
         f"{evidence.WINDOW:.0%}, by more than {evidence.COLLAPSE_SIZE:g} of their best's size",
     ]
-    if claims is not None:
-        lines += _claims_section(claims, claims_metric, runs, min_seeds)
-    for metric in metrics_of(runs):
-        lines += _metric_table([r for r in rows if r["metric"] == metric], metric)
-    if compared:
-        shown = [c for c in compared if c["metric"] == claims_metric]
-        lines += _comparisons_table(shown, claims_metric, list(groups_of(runs)))
+    metrics = metrics_of(runs)
+    for metric, judged in (claims or {}).items():
+        lines += _claims_section(judged, metrics.get(metric), metric, runs, min_seeds)
+    for metric in metrics:
+        lines += _metric_table([r for r in rows if r["metric"] == metric], metrics[metric])
+    for metric in claims or {}:
+        shown = [c for c in compared or [] if c["metric"] == metric]
+        if shown:
+            lines += _comparisons_table(shown, metric, list(groups_of(runs)))
     if gate is not None:
         lines += _gate_table(gate)
     return "\n".join(lines) + "\n"
 
 
-def _claims_section(claims: list[evidence.Claim], metric: str, runs: list[Run], min_seeds: int) -> list[str]:
+def _claims_section(
+    claims: list[evidence.Claim], shown: Metric | None, metric: str, runs: list[Run], min_seeds: int
+) -> list[str]:
     used = {s: g for s, g in scheme_groups(runs).items() if g is not None}
-    out = [
-        "",
-        f"## The paper's claims, on `{metric}`",
-        "",
+    out = ["", f"## The paper's claims, on `{metric}`", ""]
+    if shown is not None and shown.counts:
+        out += [f"`{metric}` is {shown.counts}.", ""]
+    out += [
         "Groups read: "
         + ", ".join(f"{markdown_text(s)} = `{markdown_text(g)}`" for s, g in used.items())
         + ". "
@@ -746,15 +765,16 @@ def _gate_table(rows: list[dict[str, Any]]) -> list[str]:
     return out
 
 
-def _metric_table(rows: list[dict[str, Any]], metric: str) -> list[str]:
+def _metric_table(rows: list[dict[str, Any]], shown: Metric) -> list[str]:
     if not rows:
         return []
     threshold = rows[0]["threshold"]
     header = f"steps to ≥ {threshold:g}" if threshold is not None else "steps to threshold"
     out = [
         "",
-        f"## {metric}" + (f" (threshold ≥ {threshold:g})" if threshold is not None else ""),
+        f"## {shown.key}" + (f" (threshold ≥ {threshold:g})" if threshold is not None else ""),
         "",
+        *([f"{shown.ylabel}: {shown.counts}.", ""] if shown.counts else []),
         f"| label | seeds | final | final IQM [95% CI] | AUC IQM [95% CI] | best | {header} | reached "
         "| max drop | collapsed |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
@@ -809,8 +829,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument(
         "--claims-metric",
-        default=REWARD,
-        help=f"the metric the paper's claims are judged on (default {REWARD}, the paper's)",
+        nargs="+",
+        default=None,
+        help=f"the metrics the paper's claims are judged on (default: {REWARD}, the paper's, and the "
+        "task's hunting metric, e.g. predator/hits_per_agent)",
     )
     for metric in known_metrics().values():  # every task's: the sweep dir is not read yet
         p.add_argument(
@@ -840,21 +862,22 @@ def main(argv: list[str] | None = None) -> list[Path]:
         return inside(root, out / name)
 
     inside(root, out).mkdir(parents=True, exist_ok=True)
-    reps, seed, metric = args.reps, args.bootstrap_seed, args.claims_metric
+    reps, seed = args.reps, args.bootstrap_seed
+    judged = args.claims_metric or claims_metrics(runs)
     rows = summarize(runs, thresholds, reps, seed)
     written = [plot_fig2(runs, output("fig2.png")), plot_fig3(runs, output("fig3.png"))]
     if len(selfplay_sizes(runs)) > 1:
         written.append(plot_menagerie_size(runs, output("menagerie_size.png")))
     written.append(plot_profiles(runs, output("profiles.png"), reps, seed))
-    compared = comparisons(runs, metric, reps, seed)
-    claims = paper_claims(runs, metric, reps, seed, args.min_seeds)
+    compared = comparisons(runs, judged, reps, seed)
+    claims = {metric: paper_claims(runs, metric, reps, seed, args.min_seeds) for metric in judged}
     gate = gate_rows(runs)
     if gate:
         written.append(plot_gate(runs, gate, output("gate.png")))
     used = {r.path for r in runs}
     left_out = [r for r in find_runs([args.sweep_dir], max_depth=MAX_DEPTH) if r.path not in used]
     summary = markdown_summary(
-        runs, rows, args.sweep_dir, left_out, claims, compared, gate, metric, reps, seed, args.min_seeds
+        runs, rows, args.sweep_dir, left_out, claims, compared, gate, reps, seed, args.min_seeds
     )
     write_text(output("summary.md"), summary)
     written += [

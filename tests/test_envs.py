@@ -304,3 +304,39 @@ def test_reward_per_agent_counts_the_current_policys_agents_and_the_snapshots_ap
 def test_stagger_needs_the_native_backend():
     with pytest.raises(ValueError, match="stagger=true needs backend 'magent'"):
         make_env("simple_tag", backend="pettingzoo", stagger=True)
+
+
+def test_hits_are_counted_for_the_current_policys_agents_and_the_snapshots_apart():
+    """Two predators over a 4-step episode: predator 0 the current policy's, attacking every step and
+    hitting twice; predator 1 the snapshot's for the first two steps (one attack, one hit there) and the
+    current's for the last two (two attacks, no hit). The team's hits are everyone's; hits per agent and
+    the hit rate of the current policy count its 1.5 agents' worth of steps alone."""
+    from tensordict import TensorDict
+
+    task = make_task({"name": "adversarial_pursuit"})
+    attack, move = task.ATTACK_BASE, 0
+    action = torch.tensor([[attack, attack], [attack, move], [attack, attack], [attack, attack]])
+    hit = torch.tensor([[1.0, 1.0], [1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    reward = (hit + task.tag_penalty * (action >= attack)).unsqueeze(-1)
+    frozen = torch.tensor([[False, True], [False, True], [False, False], [False, False]])
+    batch = TensorDict(
+        {
+            "predator": {"frozen": frozen, "action": action},
+            "next": {
+                "done": torch.tensor([False, False, False, True]).unsqueeze(-1),
+                "predator": {"reward": reward},
+            },
+        },
+        batch_size=[4],
+    )
+    (record,) = EpisodeStats({"predator": 2}, 1, task).update(batch)
+    assert record["predator/hits"] == 3 and record["predator/attacks"] == 7
+    assert record["predator/hits_per_agent"] == pytest.approx(2 / 1.5)
+    assert record["predator/current_hit_rate"] == pytest.approx(2 / 6)
+    assert record["predator/frozen_hits_per_agent"] == pytest.approx(1 / 0.5)
+    assert record["predator/frozen_hit_rate"] == pytest.approx(1 / 1)
+    # without self-play every agent is the current policy's
+    (plain,) = EpisodeStats({"predator": 2}, 1, task).update(batch.exclude(("predator", "frozen")))
+    assert (
+        plain["predator/hits_per_agent"] == pytest.approx(3 / 2) and "predator/frozen_hit_rate" not in plain
+    )

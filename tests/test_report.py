@@ -152,6 +152,8 @@ def test_report_files_and_numbers(sweep: Path, tmp_path: Path, capsys: pytest.Ca
     assert len(rows) == 2 * 4
     for scheme in ("naive", "max_reward"):
         for metric, threshold in thresholds.items():
+            if metric not in ("episode_reward_mean", *PREDATOR):  # a task metric these runs don't log
+                continue
             want = expected(sweep, scheme, metric, threshold)
             got = rows[scheme, metric]
             assert got["threshold"] == threshold
@@ -527,3 +529,30 @@ def test_a_flat_run_has_no_step_where_a_long_window_would_fill(tmp_path: Path) -
         assert plateau == pytest.approx(np.full_like(plateau, 1500.0))
     logged = run.metrics["predator/hits"]
     assert logged[54] - logged[44] > 100  # the logged 100-episode mean jumps as the window fills
+
+
+def test_verdicts_on_hunting_beside_the_papers_metric_which_says_what_it_counts(tmp_path: Path) -> None:
+    """Runs that log the current policy's hits per predator are judged on them too, and the report says
+    that the paper's metric counts attacks."""
+    for scheme in ("none", "max_reward"):
+        for seed in range(2):
+            rows = [
+                {
+                    "iteration": i,
+                    "env_steps": 1000 * i,
+                    "episode_reward_mean_iter": -0.2 * 30 * i,
+                    "predator/hits_per_agent_iter": 2.0 * i + seed,
+                    ENDED: 2,
+                }
+                for i in range(1, 21)
+            ]
+            write_job(tmp_path / f"{scheme}{seed}", job_config(scheme, seed), rows)
+    main([str(tmp_path), "--reps", "20"])
+    summary = (tmp_path / "report" / "summary.md").read_text()
+    assert "## The paper's claims, on `episode_reward_mean`" in summary
+    assert "## The paper's claims, on `predator/hits_per_agent`" in summary
+    assert "it counts attacks (fewer is higher), not hunting" in summary
+    comparisons = read_rows(tmp_path / "report" / "comparisons.csv")
+    assert {c["statistic"] for c in comparisons if c["metric"] == "predator/hits_per_agent"} == set(
+        evidence.SCALARS
+    )

@@ -102,6 +102,7 @@ class EpisodeStats:
     def _finish(self, w: int) -> dict[str, float] | None:
         """World ``w``'s episode record (None for a shortened one), its sums cleared for the next."""
         record: dict[str, float] = {}
+        sides: dict[str, dict[str, float]] = {}
         total = 0.0
         for g, returns in self._returns.items():
             team = float(returns[w].sum())
@@ -112,6 +113,12 @@ class EpisodeStats:
             if g in self.selfplay_groups:
                 record[f"{g}/frozen_reward_per_agent"] = _per_agent(frozen_return, frozen_share)
             record[f"{g}/team_return"] = team
+            # each side's part of the team, for the task's statistics of the current policy's agents alone
+            sides[g] = {
+                "frozen_return": float(frozen_return.sum()),
+                "frozen_agents": float(frozen_share.sum()),
+            }
+            sides[g]["agents"] = float(len(returns[w]))
             total += team
             for sums in (returns, self._frozen_returns[g], self._acted[g], self._frozen_steps[g]):
                 sums[w] = 0.0
@@ -124,7 +131,7 @@ class EpisodeStats:
         if partial:
             self.shortened += 1
             return None
-        record.update(self.task.episode_stats(record, sums))
+        record.update(self.task.episode_stats(record, sums, sides))
         return record
 
 

@@ -8,6 +8,7 @@ gets the generic ``Task``: the episode returns only, and cross-play between its 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -27,7 +28,9 @@ class Metric:
     """A per-iteration metric (a ``metrics.csv`` column) as the report and the progress bar show it.
 
     ``short`` names it in the progress bar and in the report's ``--threshold-<short>`` flag; ``fmt``, when
-    set, puts it in the progress bar; ``title``, when set, gives it a panel in the report's fig2.
+    set, puts it in the progress bar; ``title``, when set, gives it a panel in the report's fig2;
+    ``verdicts``: the report judges the paper's claims on it too (besides the paper's own metric);
+    ``counts``: what it counts, in words, for the report's tables.
     """
 
     key: str
@@ -36,6 +39,8 @@ class Metric:
     threshold: float | None = None
     title: str | None = None
     fmt: str | None = None
+    verdicts: bool = False
+    counts: str = ""
 
 
 @dataclass(frozen=True)
@@ -76,8 +81,13 @@ class Task:
         """Per-world, per-step quantities ``[num_envs, T]`` that are summed over each episode."""
         return {}
 
-    def episode_stats(self, record: dict[str, float], sums: dict[str, float]) -> dict[str, float]:
-        """One finished episode's statistics, from its returns (``record``) and its ``step_counts`` sums."""
+    def episode_stats(
+        self, record: dict[str, float], sums: dict[str, float], sides: dict[str, dict[str, float]]
+    ) -> dict[str, float]:
+        """One finished episode's statistics, from its returns (``record``), its ``step_counts`` sums and,
+        per group, the snapshot's part of it (``sides[group]``: ``frozen_return``, the return of the steps
+        a frozen snapshot played; ``frozen_agents``, how many agents' worth of steps it played; ``agents``).
+        """
         return {}
 
     # ------------------------------------------------ cross-play
@@ -104,7 +114,9 @@ class AdversarialPursuit(Task):
 
         predators' sum = hits + tag_penalty * attacks,  prey's sum = -hits,  all = tag_penalty * attacks,
 
-    and hits follow from the predators' return and the number of attack actions.
+    and hits follow from the predators' return and the number of attack actions. In a self-playing group
+    the snapshot's agents' steps are counted apart: ``hits_per_agent`` and ``current_hit_rate`` are the
+    current policy's agents' alone, ``frozen_*`` the snapshot's; ``hits`` is the whole team's.
     """
 
     GROUP = "predator"
@@ -121,18 +133,48 @@ class AdversarialPursuit(Task):
     def metrics(self) -> tuple[Metric, ...]:
         g = self.GROUP
         (reward,) = super().metrics
+        attacks = (
+            "the sum of every agent's episode return; a hit gives its predator +1 and its prey −1, so hits "
+            f"cancel and it is {self.tag_penalty:g} x attacks: it counts attacks (fewer is higher), not "
+            "hunting"
+        )
         return (
-            Metric(reward.key, reward.short, reward.ylabel, -700.0, reward.title, reward.fmt),
+            Metric(reward.key, reward.short, reward.ylabel, -700.0, reward.title, reward.fmt, counts=attacks),
+            Metric(
+                f"{g}/hits_per_agent",
+                "hits-per-agent",
+                "hits per episode per predator of the current policy",
+                40.0,  # 1,000 hits of 25 predators
+                f"Hits per predator of the current policy ({g}/hits_per_agent)",
+                verdicts=True,
+                counts="the hits of the current policy's predators per episode, per predator it fielded "
+                "(a frozen snapshot's agents left out)",
+            ),
             Metric(
                 f"{g}/hits",
                 "hits",
                 "hits per episode (count)",
                 1000.0,
-                f"Predator hits per episode ({g}/hits)",
-                ".0f",
+                fmt=".0f",
+                counts="the whole team's hits per episode, a frozen snapshot's agents included",
             ),
-            Metric(f"{g}/hit_rate", "hit-rate", "hits per attack (fraction)", 0.5, fmt=".2f"),
+            Metric(
+                f"{g}/current_hit_rate",
+                "current-hit-rate",
+                "hits per attack of the current policy (fraction)",
+                0.5,
+                fmt=".2f",
+            ),
+            Metric(f"{g}/hit_rate", "hit-rate", "hits per attack of the team (fraction)", 0.5),
+            Metric(f"{g}/frozen_hits_per_agent", "frozen-hits", "hits per episode per snapshot predator"),
             Metric(f"{g}/team_return", "team-return", "predator team return per episode", 0.0),
+            Metric(
+                "prey/reward_per_agent",
+                "prey-reward",
+                "prey return per agent per episode",
+                title="Prey return per agent (prey/reward_per_agent)",
+                counts="each prey's episode return: −1 a hit taken",
+            ),
         )
 
     def batch_keys(self) -> list[tuple[str, ...]]:
@@ -143,16 +185,35 @@ class AdversarialPursuit(Task):
         mask = batch.get((self.GROUP, "mask"), None)  # dead agents' actions do not count
         if mask is not None:
             attacked &= mask
-        return {"attacks": attacked.sum(-1).double()}
+        counts = {"attacks": attacked.sum(-1).double()}
+        frozen = batch.get((self.GROUP, "frozen"), None)
+        if frozen is not None:  # a self-playing group: the snapshot's attacks apart
+            counts["frozen_attacks"] = (attacked & frozen.reshape(attacked.shape)).sum(-1).double()
+        return counts
 
-    def episode_stats(self, record: dict[str, float], sums: dict[str, float]) -> dict[str, float]:
+    def episode_stats(
+        self, record: dict[str, float], sums: dict[str, float], sides: dict[str, dict[str, float]]
+    ) -> dict[str, float]:
         g, attacks = self.GROUP, sums["attacks"]
         hits = float(round(record[f"{g}/team_return"] - self.tag_penalty * attacks))
-        return {
+        side = sides.get(g, {})
+        frozen_attacks = sums.get("frozen_attacks", 0.0)
+        frozen_hits = float(round(side.get("frozen_return", 0.0) - self.tag_penalty * frozen_attacks))
+        frozen_agents = side.get("frozen_agents", 0.0)
+        current_agents = side.get("agents", 1.0) - frozen_agents
+        current_hits, current_attacks = hits - frozen_hits, attacks - frozen_attacks
+        stats = {
             f"{g}/attacks": attacks,
             f"{g}/hits": hits,
             f"{g}/hit_rate": hits / attacks if attacks else 0.0,
+            f"{g}/hits_per_agent": current_hits / current_agents if current_agents > 1e-9 else math.nan,
+            f"{g}/current_hit_rate": current_hits / current_attacks if current_attacks else 0.0,
         }
+        if "frozen_attacks" in sums:
+            played = frozen_agents > 1e-9
+            stats[f"{g}/frozen_hits_per_agent"] = frozen_hits / frozen_agents if played else math.nan
+            stats[f"{g}/frozen_hit_rate"] = frozen_hits / frozen_attacks if frozen_attacks else math.nan
+        return stats
 
     def crossplay(self, env) -> CrossPlay:
         g = self.GROUP
