@@ -162,7 +162,9 @@ def test_the_targets_list_holds_the_conf_trees_and_only_the_projects_own():
     from marl_sp.envs import make_env
 
     for yaml in Path(CONF_DIR).rglob("*.yaml"):
-        check_targets(OmegaConf.to_container(OmegaConf.load(yaml)))
+        node = OmegaConf.to_container(OmegaConf.load(yaml))
+        node.pop("hydra", None)  # Hydra's own settings (its callbacks): Hydra builds them; no run stores them
+        check_targets(node)
     for target in TARGETS:
         built = get_object(target)
         assert built.__module__.startswith("marl_sp.") and (isinstance(built, type) or built is make_env)

@@ -163,9 +163,8 @@ class AdversarialPursuit(Task):
                 "current-hit-rate",
                 "hits per attack of the current policy (fraction)",
                 0.5,
-                fmt=".2f",
             ),
-            Metric(f"{g}/hit_rate", "hit-rate", "hits per attack of the team (fraction)", 0.5),
+            Metric(f"{g}/hit_rate", "hit-rate", "hits per attack of the team (fraction)", 0.5, fmt=".2f"),
             Metric(f"{g}/frozen_hits_per_agent", "frozen-hits", "hits per episode per snapshot predator"),
             Metric(f"{g}/team_return", "team-return", "predator team return per episode", 0.0),
             Metric(
