@@ -4,8 +4,10 @@ allowed; and the one way objects are built from a configuration (``build``).
 Every key has a type: the top-level keys' from ``RunSettings``, a group's from the signature of the
 class or function its ``_target_`` names (``PPOSettings``, ``MLP``, the roles, the gates, the samplers,
 ``make_env`` and, for MAgent2 envs, the env's own keywords and their defaults); the self-play scheme's
-own keys' from ``SelfPlaySettings``. Ranges are checked by the classes themselves when they are built
-(their ``__post_init__``/``__init__``) and here for what no class owns. A stored configuration (a
+own keys' from ``SelfPlaySettings``. A key the target does not take is an error naming the choices. Ranges
+are checked by the classes themselves (their ``__post_init__``/``__init__``, with ``check_range``), which
+``check_config`` builds for that before any env or network exists, and here for what no class owns (the
+budget against the batch, the env's keys). Floats must be finite everywhere. A stored configuration (a
 checkpoint's, on resume and in evaluate) is data: ``check_targets`` allows only ``_target_``s among this
 project's own classes, so nothing it names runs.
 """
@@ -16,6 +18,7 @@ import inspect
 import math
 import types
 import typing
+import warnings
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -88,22 +91,61 @@ def check_config(cfg: DictConfig) -> None:
     for group in ("algo", "model", "logger"):
         if cfg.get(group) is not None and cfg[group].get("_target_"):
             check_node(cfg[group], _target(cfg[group]), f"{group}.")
+    build(cfg.model)  # settings only: their ranges, before any env or network exists
+    check_budget(cfg.total_env_steps, build(cfg.algo).frames_per_batch)
     check_env(cfg.env)
     check_selfplay_config(cfg.selfplay)
 
 
+def check_budget(total_env_steps: int, frames_per_batch: int) -> None:
+    """A run does whole iterations of ``frames_per_batch`` env steps: a budget below one is refused, and
+    one that is no multiple is rounded up (as RLlib's ``timesteps_total`` stops at the first iteration
+    that reaches it), with a warning that says so."""
+    if total_env_steps < frames_per_batch:
+        raise ValueError(
+            f"total_env_steps={total_env_steps}: must be >= algo.frames_per_batch={frames_per_batch} "
+            "(a run does whole iterations of frames_per_batch env steps)"
+        )
+    if total_env_steps % frames_per_batch:
+        iterations = math.ceil(total_env_steps / frames_per_batch)
+        warnings.warn(
+            f"total_env_steps={total_env_steps} is no multiple of algo.frames_per_batch={frames_per_batch}: "
+            f"the run does {iterations} iterations, {iterations * frames_per_batch} env steps",
+            stacklevel=2,
+        )
+
+
 def check_env(env: DictConfig) -> None:
-    """The env group: ``make_env``'s keys, and for a MAgent2 env its own keywords, their types from the
-    env's defaults, the episode length and the smallest map its agents fit on."""
-    from marl_sp.envs import make_env
+    """The env group: ``make_env``'s keys, the backend and env name, the episode length; for a MAgent2 env
+    its own keywords, their types from the env's defaults, and the smallest map its agents fit on; for a
+    short-named MPE env its env class's keywords (any other is unknown), their types and the smallest
+    counts of agents."""
+    from marl_sp.envs import check_env_name, make_env
     from marl_sp.envs.magent import MAGENT_ENVS, MIN_MAP_SIZE, magent_defaults
+    from marl_sp.envs.pettingzoo import MIN_COUNTS, PETTINGZOO_ENVS, make_pettingzoo_env, pettingzoo_env_class
 
     check_node(env, make_env, "env.")
+    backend = env.get("backend", "magent")
+    check_env_name(env.get("name"), backend)
     if env.get("max_cycles") is not None:
         check_value("env.max_cycles", env.max_cycles, int)
         _at_least("env.max_cycles", env.max_cycles, 1)
-    if env.get("backend", "magent") != "magent" or env.get("name") not in MAGENT_ENVS:
-        return  # make_env names what is wrong with other envs
+    if env.name not in MAGENT_ENVS:
+        if env.get("map_size") is not None:
+            raise ValueError(
+                f"env.map_size={env.map_size}: a MAgent2 key, and env {env.name!r} is no MAgent2 env "
+                "(experiment=smoke sets it: that preset is for MAgent2 envs; shorten another env's run "
+                "with total_env_steps)"
+            )
+        if env.name in PETTINGZOO_ENVS:  # its own keywords, their types and counts from its defaults
+            own = pettingzoo_env_class(env.name)
+            check_node(env, own, "env.", known=[make_env, make_pettingzoo_env])
+            for key, low in MIN_COUNTS.get(env.name, {}).items():
+                if env.get(key) is not None:
+                    _at_least(f"env.{key}", env[key], low)
+        return
+    if backend != "magent":
+        return  # the stock wrapper's keywords are MAgent2's: the env names any it does not take
     defaults = magent_defaults(env.name)
     for key, value in env.items():
         default = defaults.get(key)
@@ -126,14 +168,18 @@ def check_selfplay_config(sp: DictConfig) -> None:
     for part in ("gate", "sampler", "role"):
         if sp.get(part) is not None:
             check_node(sp[part], _target(sp[part]), f"selfplay.{part}.")
+            build(sp[part])  # settings only: their ranges
     check_node(settings.reward, _target(settings.reward), "selfplay.reward.")
+    build(OmegaConf.create(settings.reward))
 
 
 # ---------------------------------------------------------------- types
 
 
-def check_node(node: Any, target: Any, prefix: str) -> None:
-    """Each key of a config node against the type its target takes for it (annotation, else default)."""
+def check_node(node: Any, target: Any, prefix: str, known: list | None = None) -> None:
+    """Each key of a config node against the type its target takes for it (annotation, else default); a
+    key that neither the target nor the ``known`` callables (the target's callers) take is an error,
+    unless the target takes any keyword (``**kwargs``)."""
     try:
         hints = typing.get_type_hints(target)
     except Exception:  # a target without resolvable annotations: its defaults still tell
@@ -141,16 +187,29 @@ def check_node(node: Any, target: Any, prefix: str) -> None:
     try:
         params = inspect.signature(target).parameters
     except (TypeError, ValueError):
-        params = {}
+        params = None  # a signature it cannot tell: any key may be the target's
+    takes_any = params is None or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    params = params or {}
+    choices = {k for f in (target, *(known or [])) for k in _keywords(f)}
     for key, value in node.items():
         if str(key).startswith("_"):
             continue
+        if not takes_any and key not in choices:
+            raise ValueError(f"{prefix}{key}: unknown key; choices: {sorted(choices)}")
         expected = hints.get(key)
         if expected is None and key in params:
             default = params[key].default
             expected = None if default in (inspect.Parameter.empty, None) else type(default)
         if expected is not None:
             check_value(f"{prefix}{key}", value, expected)
+
+
+def _keywords(function: Any) -> list[str]:
+    try:
+        params = inspect.signature(function).parameters
+    except (TypeError, ValueError):
+        return []
+    return [k for k, p in params.items() if p.kind is not inspect.Parameter.VAR_KEYWORD]
 
 
 def check_value(key: str, value: Any, expected: Any) -> None:
@@ -171,7 +230,7 @@ def _matches(value: Any, expected: Any) -> bool:
     if expected is int:
         return isinstance(value, int) and not isinstance(value, bool)
     if expected is float:
-        return isinstance(value, int | float) and not isinstance(value, bool) and not math.isnan(value)
+        return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
     if expected is str:
         return isinstance(value, str)
     if origin in (list, tuple) or expected in (list, tuple):
@@ -186,7 +245,7 @@ def _describe(expected: Any) -> str:
     origin = typing.get_origin(expected)
     if origin in (typing.Union, types.UnionType):
         return " or ".join(_describe(t) for t in typing.get_args(expected))
-    names = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+    names = {bool: "true or false", int: "an integer", float: "a finite number", str: "a string"}
     if expected in names:
         return names[expected]
     if expected is type(None):
@@ -199,12 +258,43 @@ def _describe(expected: Any) -> str:
     return getattr(expected, "__name__", str(expected))
 
 
-_PLURAL = {bool: "booleans", int: "integers", float: "numbers", str: "strings"}
+_PLURAL = {bool: "booleans", int: "integers", float: "finite numbers", str: "strings"}
+
+
+def check_range(
+    key: str,
+    value: Any,
+    low: float | None = None,
+    high: float | None = None,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+    note: str = "",
+) -> None:
+    """``value`` a finite number within the bounds (``None``: unbounded; ``*_open``: the bound excluded),
+    else an error naming the key, the value and the range, e.g. ``algo.lr=2.0: must lie in (0, 1]``."""
+    inside = (
+        isinstance(value, int | float)
+        and not isinstance(value, bool)
+        and math.isfinite(value)
+        and (low is None or value > low or (value == low and not low_open))
+        and (high is None or value < high or (value == high and not high_open))
+    )
+    if inside:
+        return
+    if low is not None and high is not None:
+        allowed = f"lie in {'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
+    elif low is not None:
+        allowed = f"be {'>' if low_open else '>='} {low}"
+    elif high is not None:
+        allowed = f"be {'<' if high_open else '<='} {high}"
+    else:
+        allowed = "be a finite number"
+    raise ValueError(f"{key}={value!r}: must {allowed}" + (f" {note}" if note else ""))
 
 
 def _at_least(key: str, value: Any, low: int, why: str = "") -> None:
-    if value < low:
-        raise ValueError(f"{key}={value!r}: must be >= {low}" + (f" {why}" if why else ""))
+    check_range(key, value, low, note=why)
 
 
 # ---------------------------------------------------------------- targets

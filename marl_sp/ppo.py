@@ -24,6 +24,7 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
+from marl_sp.config import check_range
 from marl_sp.models import ModelFactory
 
 #: The two parts of a group's learner, each with its own parameters and loss terms.
@@ -62,7 +63,7 @@ class PPOSettings:
         for key in ("frames_per_batch", "rollout_fragment", "num_epochs", "minibatch_size"):
             value = getattr(self, key)
             if not isinstance(value, int) or value < 1:
-                raise ValueError(f"algo.{key} must be a positive integer, got {value!r}")
+                raise ValueError(f"algo.{key}={value!r}: must be a positive integer")
         if self.frames_per_batch % self.rollout_fragment:
             raise ValueError(
                 f"algo.frames_per_batch ({self.frames_per_batch}) must be a multiple of "
@@ -80,18 +81,24 @@ class PPOSettings:
                 f"{fragments} fragments (frames_per_batch {self.frames_per_batch} / rollout_fragment "
                 f"{self.rollout_fragment}), so that every world collects whole fragments"
             )
-        for key in ("lr", "clip_epsilon", "gamma"):
-            if not getattr(self, key) > 0:
-                raise ValueError(f"algo.{key} must be > 0, got {getattr(self, key)!r}")
-        if not 0 <= self.lmbda <= 1 or not 0 < self.gamma <= 1:
-            raise ValueError(f"algo.lmbda and algo.gamma must lie in [0, 1], got {self.lmbda}, {self.gamma}")
-        if self.kl_coeff < 0 or self.entropy_coeff < 0:
-            raise ValueError("algo.kl_coeff and algo.entropy_coeff must be >= 0")
+        # lr=1e10 ran to "complete" with a loss near 1e12 and zero entropy
+        why = "(Adam moves each weight by about lr a step: past 1, more than the weights' own scale)"
+        check_range("algo.lr", self.lr, 0, 1, low_open=True, note=why)
+        check_range("algo.gamma", self.gamma, 0, 1, low_open=True)
+        check_range("algo.lmbda", self.lmbda, 0, 1)
+        # the ratio is clipped to [1 - eps, 1 + eps]: eps >= 1 leaves no lower bound
+        check_range("algo.clip_epsilon", self.clip_epsilon, 0, 1, low_open=True, high_open=True)
+        for key in ("entropy_coeff", "critic_coeff", "kl_coeff"):
+            check_range(f"algo.{key}", getattr(self, key), 0)
+        check_range("algo.kl_target", self.kl_target, 0, low_open=True)
+        for key, off in (("value_clip", "no clipping of the value"), ("max_grad_norm", "no clipping")):
+            if getattr(self, key) is not None:
+                check_range(f"algo.{key}", getattr(self, key), 0, low_open=True, note=f"(or null: {off})")
         if self.time_limit not in ("bootstrap", "terminal"):
-            raise ValueError(f"Unknown algo.time_limit {self.time_limit!r}; choices: bootstrap, terminal")
+            raise ValueError(f"algo.time_limit={self.time_limit!r}: must be one of ['bootstrap', 'terminal']")
         if self.loss_critic_type not in ("l2", "l1", "smooth_l1"):
             raise ValueError(
-                f"Unknown algo.loss_critic_type {self.loss_critic_type!r}; choices: l2, l1, smooth_l1"
+                f"algo.loss_critic_type={self.loss_critic_type!r}: must be one of ['l2', 'l1', 'smooth_l1']"
             )
 
     @property

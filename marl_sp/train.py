@@ -20,6 +20,7 @@ from pathlib import Path
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torchrl.checkpoint import GlobalRNGState, StopOnSignal
 from tqdm import tqdm
@@ -35,6 +36,9 @@ from marl_sp.ppo import GroupLearner, PPOSettings, as_fragments
 from marl_sp.run import EXIT_STOPPED, RunDir
 from marl_sp.selfplay.selfplay import collection_policy, make_selfplay
 from marl_sp.updates import parallel_by_default, update_groups
+
+#: The exit code of a run whose settings were refused (a ``ValueError`` naming the key): 2, a usage error.
+EXIT_REJECTED = 2
 
 
 class RunStopped(Exception):
@@ -308,6 +312,15 @@ def progress_fields(row: dict, task: Task) -> dict:
     return shown
 
 
+def reject(err: ValueError) -> None:
+    """A refused setting: its one line and ``EXIT_REJECTED``, not a traceback. With ``HYDRA_FULL_ERROR=1``,
+    and in a sweep (whose other jobs go on; Hydra reports the failed one at the end), raised as it is."""
+    if os.environ.get("HYDRA_FULL_ERROR") == "1" or HydraConfig.get().mode == RunMode.MULTIRUN:
+        raise err
+    print(f"error: {err}", file=sys.stderr)
+    sys.exit(EXIT_REJECTED)
+
+
 @hydra.main(version_base=None, config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> None:
     run_dir = Path(cfg.resume) if cfg.resume else Path(HydraConfig.get().runtime.output_dir)
@@ -324,10 +337,12 @@ def main(cfg: DictConfig) -> None:
         row = train(cfg, run_dir, resume_overrides=overrides)
     except BudgetMet as met:
         if cfg.resume:  # asked to train on: say why there is nothing to do
-            raise
+            reject(met)
         # the same job again into its own run dir (a sweep run once more after a kill): already done
         print(f"complete, skipped: {met}", file=sys.stderr)
         return
+    except ValueError as err:  # this project's word for a bad setting, naming the key and what is allowed
+        reject(err)
     except RunStopped as stopped:
         print(f"\n{stopped}\nresume: python -m marl_sp.train resume={run_dir}", file=sys.stderr)
         handler = handlers.get(getattr(signal, stopped.signal_name, None))

@@ -206,7 +206,7 @@ def test_uniform_random_play_matches_reference_hit_rate():
         (lambda: make_env("adversarial_pursuit", map_size=20, tag_penaltyy=-0.2), "tag_penaltyy"),
         (lambda: make_env("adversarial_pursuit", backend="pettingzoo", colour="red"), "colour"),
         (lambda: make_env("adversarial_pursuit", num_envs=0), "num_envs"),
-        (lambda: make_env("simple_tag"), "backend='pettingzoo'"),
+        (lambda: make_env("simple_tag"), "env.backend=pettingzoo"),
     ],
 )
 def test_bad_input_names_the_value_and_the_choices(call, message):

@@ -31,7 +31,7 @@ def test_each_agent_gets_the_same_network_and_the_strided_cnn_is_small(model, fe
 
 
 def test_bad_cnn_settings_are_refused_naming_the_value():
-    with pytest.raises(ValueError, match="model.stride must be a positive integer, got 0"):
+    with pytest.raises(ValueError, match=r"model\.stride=0: must be a positive integer"):
         CNN(stride=0)
     with pytest.raises(ValueError, match="model=cnn needs \\(H, W, C\\) observations, got shape \\(18,\\)"):
         CNN().actor((18,), 5)

@@ -19,6 +19,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.objectives.value import GAE
 
+from marl_sp.config import check_config
 from marl_sp.envs import make_env
 from marl_sp.envs.stats import mean_records
 from marl_sp.envs.tasks import make_task
@@ -27,7 +28,7 @@ from marl_sp.models import MLP
 from marl_sp.ppo import PARTS, GroupLearner, PPOSettings, RLlibClipPPOLoss
 from marl_sp.run import load_checkpoint
 from marl_sp.scripted import UniformRandomPolicy
-from marl_sp.train import progress_fields, train
+from marl_sp.train import EXIT_REJECTED, progress_fields, train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -182,8 +183,8 @@ def test_only_train_groups_learn(make_cfg, tmp_path):
     )
 
 
-def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    env = {**os.environ, "WANDB_MODE": "offline", "PYTHONUNBUFFERED": "1"}
+def run_cli(*args: str, timeout: float = 300, **env_vars: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "WANDB_MODE": "offline", "PYTHONUNBUFFERED": "1", **env_vars}
     return subprocess.run(
         [sys.executable, "-m", "marl_sp.train", *args],
         cwd=ROOT,
@@ -301,13 +302,13 @@ def test_a_non_finite_sgd_step_undoes_the_whole_update(monkeypatch):
         (["train_groups=[wolf]"], "wolf"),
         (["algo.rollout_fragment=30"], "rollout_fragment"),
         (["total_env_steps=0"], "total_env_steps"),
-        (["env.tag_penalty=abc"], r"env\.tag_penalty='abc': must be a number"),
+        (["env.tag_penalty=abc"], r"env\.tag_penalty='abc': must be a finite number"),
         (["env.map_size=5"], r"env\.map_size=5: must be >= 9 \(the smallest map adversarial_pursuit"),
         (["env.map_size=7"], r"env\.map_size=7: must be >= 9"),
         (["env=battle", "env.map_size=11"], r"env\.map_size=11: must be >= 12 \(the smallest map battle"),
         (["seed=abc"], r"seed='abc': must be an integer"),
         (["seed=-1"], r"seed=-1: must be >= 0"),
-        (["algo.lr=abc"], r"algo\.lr='abc': must be a number"),
+        (["algo.lr=abc"], r"algo\.lr='abc': must be a finite number"),
         (["torch_threads=-1"], r"torch_threads=-1: must be >= 1"),
         (["device=meta"], r"device='meta': must be cpu or cuda"),
         (["env.max_cycles=0"], r"env\.max_cycles=0: must be >= 1"),
@@ -323,12 +324,86 @@ def test_a_non_finite_sgd_step_undoes_the_whole_update(monkeypatch):
             r"selfplay\.sampler\.ema='x'",
         ),
         (["algo._target_=os.system"], r"algo\._target_='os\.system': only this project's classes"),
+        # ranges (issue 20, case 12)
+        (["algo.max_grad_norm=-0.5"], r"algo\.max_grad_norm=-0\.5: must be > 0 \(or null: no clipping\)"),
+        (["algo.kl_target=-0.01"], r"algo\.kl_target=-0\.01: must be > 0"),
+        (["algo.critic_coeff=-1"], r"algo\.critic_coeff=-1: must be >= 0"),
+        (["algo.value_clip=-1"], r"algo\.value_clip=-1: must be > 0 \(or null"),
+        (["algo.clip_epsilon=1.5"], r"algo\.clip_epsilon=1\.5: must lie in \(0, 1\)"),
+        (["algo.gamma=1.5"], r"algo\.gamma=1\.5: must lie in \(0, 1\]"),
+        (["algo.lmbda=-0.1"], r"algo\.lmbda=-0\.1: must lie in \[0, 1\]"),
+        (["algo.lr=1e10"], r"algo\.lr=10000000000\.0: must lie in \(0, 1\] \(Adam moves each weight"),
+        (["algo.clip_epsilon=inf"], r"algo\.clip_epsilon=inf: must be a finite number"),
+        (["algo.entropy_coeff=inf"], r"algo\.entropy_coeff=inf: must be a finite number"),
+        (["env.tag_penalty=-inf"], r"env\.tag_penalty=-inf: must be a finite number"),
+        (["total_env_steps=100"], r"total_env_steps=100: must be >= algo\.frames_per_batch=200"),
+        (
+            ["selfplay=naive", "selfplay/sampler=pfsp", "selfplay.sampler.ema=5"],
+            r"sampler\.ema=5: must lie in \(0, 1\]",
+        ),
+        (
+            ["selfplay=naive", "selfplay/sampler=pfsp", "+selfplay.sampler.floor=0"],
+            r"sampler\.floor=0: must lie in",
+        ),
+        (
+            ["selfplay=naive", "selfplay.role.frozen_share=1.5"],
+            r"role\.frozen_share=1\.5: must lie in \(0, 1\)",
+        ),
+        (
+            ["env=simple_tag", "~env.map_size", "env.continuous_actions=maybe"],
+            r"continuous_actions='maybe': must be true or false",
+        ),
+        (
+            ["env=simple_tag", "~env.map_size", "env.num_adversaries=0"],
+            r"env\.num_adversaries=0: must be >= 1",
+        ),
+        # messages that name the key and the cause (case 13)
+        (
+            ["env=simple_tag"],
+            r"env\.map_size=20: a MAgent2 key.*experiment=smoke sets it: that preset is for MAgent2",
+        ),
+        (["+algo.unknown_key=1"], r"algo\.unknown_key: unknown key; choices: \[.*'clip_epsilon'"),
+        (
+            ["env=simple_tag", "~env.map_size", "+env.colour=red"],
+            r"env\.colour: unknown key; choices: \[.*'num_good'",
+        ),
+        (
+            ["selfplay=naive", "+selfplay.gate.margin=1"],
+            r"selfplay\.gate\.margin: unknown key; choices: \[\]",
+        ),
+        (["model.critic=oracle"], r"model\.critic='oracle': must be one of \['local', 'centralised'\]"),
+        (["model.activation=gelu"], r"model\.activation='gelu': must be one of"),
+        (
+            ["selfplay=naive", "selfplay/sampler=pfsp", "selfplay.sampler.weighting=easy"],
+            r"sampler\.weighting='easy': must be one of",
+        ),
+        (["env.name=pursuit"], r"env\.name='pursuit': must be one of \['adversarial_pursuit'"),
+        (["env.backend=gym"], r"env\.backend='gym': must be one of \['magent', 'pettingzoo'\]"),
     ],
 )
 def test_bad_overrides_fail_at_start_up_naming_the_value(make_cfg, tmp_path, overrides, message):
     with pytest.raises(ValueError, match=message):
         train(make_cfg(*TINY, *overrides), tmp_path)
     assert not (tmp_path / "metrics.csv").exists()
+
+
+def test_a_budget_of_part_of_an_iteration_is_rounded_up_with_a_warning(make_cfg):
+    with pytest.warns(
+        UserWarning,
+        match=r"total_env_steps=300 is no multiple of algo\.frames_per_batch=200: "
+        r"the run does 2 iterations, 400 env steps",
+    ):
+        check_config(make_cfg(*TINY, "total_env_steps=300"))
+
+
+def test_a_refused_setting_prints_its_one_line_not_a_traceback(tmp_path):
+    args = (*TINY, "algo.max_grad_norm=-0.5", f"hydra.run.dir={tmp_path}")
+    result = run_cli(*args, HYDRA_FULL_ERROR="0")
+    assert result.returncode == EXIT_REJECTED
+    assert result.stderr.strip() == "error: algo.max_grad_norm=-0.5: must be > 0 (or null: no clipping)"
+    full = run_cli(*args, HYDRA_FULL_ERROR="1")
+    assert full.returncode not in (0, EXIT_REJECTED)
+    assert "Traceback" in full.stderr and full.stderr.strip().endswith("must be > 0 (or null: no clipping)")
 
 
 def test_unknown_config_group_choice_lists_the_choices():

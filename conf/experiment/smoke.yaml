@@ -1,5 +1,6 @@
 # @package _global_
 # Seconds-long runs for tests and for trying a sweep: map 20 (5 predators, 10 prey), tiny networks.
+# For MAgent2 envs (map_size is theirs): with an MPE env the start-up checks refuse it, naming this preset.
 env:
   map_size: 20
   max_cycles: 100

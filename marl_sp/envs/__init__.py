@@ -12,11 +12,37 @@ import torch
 from torchrl.envs import EnvBase
 
 from marl_sp.envs.magent import MAGENT_ENVS, MAgentEnv
-from marl_sp.envs.pettingzoo import PETTINGZOO_ENVS, make_parallel_env, make_pettingzoo_env
+from marl_sp.envs.pettingzoo import (
+    PETTINGZOO_ENVS,
+    check_pettingzoo_name,
+    make_parallel_env,
+    make_pettingzoo_env,
+)
 
 BACKENDS = ("magent", "pettingzoo")
 
-__all__ = ["BACKENDS", "MAGENT_ENVS", "PETTINGZOO_ENVS", "MAgentEnv", "make_env", "make_parallel_env"]
+__all__ = [
+    "BACKENDS",
+    "MAGENT_ENVS",
+    "PETTINGZOO_ENVS",
+    "MAgentEnv",
+    "check_env_name",
+    "make_env",
+    "make_parallel_env",
+]
+
+
+def check_env_name(name: str, backend: str) -> None:
+    """A backend and an env it can run, else an error naming the key, the value and the choices."""
+    if backend not in BACKENDS:
+        raise ValueError(f"env.backend={backend!r}: must be one of {list(BACKENDS)}")
+    if backend == "pettingzoo":
+        check_pettingzoo_name(name)
+    elif name not in MAGENT_ENVS:
+        raise ValueError(
+            f"env.name={name!r}: must be one of {sorted(MAGENT_ENVS)} for env.backend=magent "
+            f"(other PettingZoo envs, e.g. {sorted(PETTINGZOO_ENVS)}, use env.backend=pettingzoo)"
+        )
 
 
 def make_env(
@@ -42,16 +68,10 @@ def make_env(
             episode is shortened so the phases spread evenly over the episode length.
         env_kwargs: passed to the env (``map_size``, ``max_cycles``, ``tag_penalty``, ``return_state`` ...).
     """
-    if backend not in BACKENDS:
-        raise ValueError(f"Unknown backend {backend!r}; choices: {list(BACKENDS)}")
+    check_env_name(name, backend)
     if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
     if backend == "magent":
-        if name not in MAGENT_ENVS:
-            raise ValueError(
-                f"Unknown env {name!r} for backend 'magent'; choices: {sorted(MAGENT_ENVS)} "
-                f"(other PettingZoo envs, e.g. {sorted(PETTINGZOO_ENVS)}, use backend='pettingzoo')"
-            )
         return MAgentEnv(name, num_envs=num_envs, seed=seed, device=device, stagger=stagger, **env_kwargs)
     if stagger:
         raise ValueError(f"env.stagger=true needs backend 'magent' (env {name!r} uses backend {backend!r})")

@@ -23,6 +23,13 @@ PETTINGZOO_ENVS: dict[str, tuple[str, str]] = {
     "simple_spread": ("mpe2", "simple_spread"),
 }
 
+#: The smallest count of agents (or obstacles) each short-named env's keywords may give.
+MIN_COUNTS: dict[str, dict[str, int]] = {
+    "simple_tag": {"num_good": 1, "num_adversaries": 1, "num_obstacles": 0},
+    "simple_adversary": {"N": 1},
+    "simple_spread": {"N": 1},
+}
+
 
 def resolve_module(name: str) -> str:
     """The module path of a short-named env: the highest ``<stem>_vN`` its installed package provides."""
@@ -42,16 +49,19 @@ def resolve_module(name: str) -> str:
     return f"{package_name}.{versions[max(versions)]}"
 
 
+def pettingzoo_env_class(name: str):
+    """The env class behind a short-named env's ``parallel_env`` (which takes ``**kwargs``): its
+    keywords and their defaults are the env's."""
+    module = importlib.import_module(resolve_module(name))
+    return getattr(module, "raw_env", module.parallel_env)
+
+
 def make_parallel_env(name: str, **env_kwargs: Any):
     """A PettingZoo parallel env by short name (MAgent2 or MPE) or by module path (``pkg.module_v1``)."""
     if name in MAGENT_ENVS:
         return make_magent_parallel_env(name, **env_kwargs)
+    check_pettingzoo_name(name)
     module_path = resolve_module(name) if name in PETTINGZOO_ENVS else name
-    if "." not in module_path:
-        raise ValueError(
-            f"Unknown env {name!r}; choices: {sorted(MAGENT_ENVS) + sorted(PETTINGZOO_ENVS)} "
-            "or a PettingZoo module path such as 'pettingzoo.butterfly.pistonball_v6'"
-        )
     try:
         module = importlib.import_module(module_path)
     except ImportError as err:
@@ -62,6 +72,15 @@ def make_parallel_env(name: str, **env_kwargs: Any):
         return module.parallel_env(**env_kwargs)
     except TypeError as err:
         raise ValueError(f"PettingZoo env {name!r} rejected keyword(s) {sorted(env_kwargs)}: {err}") from err
+
+
+def check_pettingzoo_name(name: str) -> None:
+    """A short-named env or a module path (``pkg.module_v1``), else an error naming the choices."""
+    if name not in MAGENT_ENVS and name not in PETTINGZOO_ENVS and "." not in str(name):
+        raise ValueError(
+            f"env.name={name!r}: must be one of {sorted(MAGENT_ENVS) + sorted(PETTINGZOO_ENVS)} "
+            "or a PettingZoo module path such as 'pettingzoo.butterfly.pistonball_v6'"
+        )
 
 
 class PettingZooBatch(SerialEnv):

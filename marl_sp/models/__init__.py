@@ -21,7 +21,7 @@ ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
 
 def _activation(name: str) -> type[nn.Module]:
     if name not in ACTIVATIONS:
-        raise ValueError(f"Unknown activation {name!r}; choices: {sorted(ACTIVATIONS)}")
+        raise ValueError(f"model.activation={name!r}: must be one of {sorted(ACTIVATIONS)}")
     return ACTIVATIONS[name]
 
 
@@ -149,12 +149,12 @@ class ModelFactory:
 
     def __post_init__(self) -> None:
         if self.critic not in CRITICS:
-            raise ValueError(f"Unknown critic {self.critic!r}; choices: {list(CRITICS)}")
+            raise ValueError(f"model.critic={self.critic!r}: must be one of {list(CRITICS)}")
         if self.critic_context not in CONTEXTS:
-            raise ValueError(f"Unknown critic_context {self.critic_context!r}; choices: {list(CONTEXTS)}")
+            raise ValueError(f"model.critic_context={self.critic_context!r}: must be one of {list(CONTEXTS)}")
         _activation(self.activation)
         if not self.hidden or any(int(w) < 1 for w in self.hidden):
-            raise ValueError(f"hidden must list positive layer widths, got {self.hidden}")
+            raise ValueError(f"model.hidden={self.hidden}: must list positive layer widths")
 
     @property
     def uses_state(self) -> bool:
@@ -212,9 +212,9 @@ class CNN(ModelFactory):
         super().__post_init__()
         for key in ("kernel", "stride"):
             if not isinstance(getattr(self, key), int) or getattr(self, key) < 1:
-                raise ValueError(f"model.{key} must be a positive integer, got {getattr(self, key)!r}")
+                raise ValueError(f"model.{key}={getattr(self, key)!r}: must be a positive integer")
         if not self.channels or any(int(c) < 1 for c in self.channels):
-            raise ValueError(f"model.channels must list positive channel counts, got {self.channels}")
+            raise ValueError(f"model.channels={self.channels}: must list positive channel counts")
 
     def encoder(self, obs_shape: tuple[int, ...]) -> tuple[nn.Module, int]:
         if len(obs_shape) != 3:

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from marl_sp.config import check_range
 from marl_sp.selfplay.menagerie import Snapshot
 
 if TYPE_CHECKING:
@@ -61,8 +62,7 @@ class FrozenRole(Role):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if not 0.0 < self.frozen_share < 1.0:
-            raise ValueError(f"selfplay.role.frozen_share must lie in (0, 1), got {self.frozen_share}")
+        check_range("selfplay.role.frozen_share", self.frozen_share, 0, 1, low_open=True, high_open=True)
 
     def frozen_mask(self, num_envs: int, n_agents: int, generator: torch.Generator) -> torch.Tensor:
         """``[num_envs, n_agents]`` bool: the agents that act with the snapshot."""

@@ -10,6 +10,7 @@ import math
 
 import torch
 
+from marl_sp.config import check_range
 from marl_sp.selfplay.menagerie import Menagerie, Snapshot
 
 Choice = Snapshot | None  # None: the current policy
@@ -57,8 +58,7 @@ class LatestRatioSampler(Sampler):
     name = "latest_ratio"
 
     def __init__(self, p: float = 0.5) -> None:
-        if not 0.0 <= p <= 1.0:
-            raise ValueError(f"latest_ratio sampler: p must lie in [0, 1], got {p}")
+        check_range("selfplay.sampler.p", p, 0, 1)
         self.p = p
 
     def distribution(self, menagerie: Menagerie) -> list[tuple[Choice, float]]:
@@ -72,8 +72,7 @@ class DeltaUniformSampler(Sampler):
     name = "delta_uniform"
 
     def __init__(self, delta: float = 0.5) -> None:
-        if not 0.0 <= delta < 1.0:
-            raise ValueError(f"delta_uniform sampler: delta must lie in [0, 1), got {delta}")
+        check_range("selfplay.sampler.delta", delta, 0, 1, high_open=True)
         self.delta = delta
 
     def distribution(self, menagerie: Menagerie) -> list[tuple[Choice, float]]:
@@ -102,7 +101,12 @@ class PFSPSampler(Sampler):
 
     def __init__(self, weighting: str = "hard", ema: float = 0.1, floor: float = 1e-3) -> None:
         if weighting not in WEIGHTINGS:
-            raise ValueError(f"Unknown pfsp weighting {weighting!r}; choices: {sorted(WEIGHTINGS)}")
+            raise ValueError(f"selfplay.sampler.weighting={weighting!r}: must be one of {sorted(WEIGHTINGS)}")
+        check_range(
+            "selfplay.sampler.ema", ema, 0, 1, low_open=True, note="(the rate of the win rate's mean)"
+        )
+        # the weights f(x) lie in [0, 1]; a floor of 0 lets every member's weight vanish at once
+        check_range("selfplay.sampler.floor", floor, 0, 1, low_open=True)
         self.weighting, self.f, self.ema, self.floor = weighting, WEIGHTINGS[weighting], ema, floor
 
     def distribution(self, menagerie: Menagerie) -> list[tuple[Choice, float]]:

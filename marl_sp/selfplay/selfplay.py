@@ -242,7 +242,7 @@ class SelfPlaySettings:
         keys = {f.name for f in fields(cls)}
         unknown = sorted(str(k) for k in node if k not in keys and not str(k).startswith("_"))
         if unknown:
-            raise ValueError(f"selfplay.{unknown[0]}: not a key of a self-play scheme; keys: {sorted(keys)}")
+            raise ValueError(f"selfplay.{unknown[0]}: unknown key; choices: {sorted(keys)}")
         return cls(**{k: v for k, v in node.items() if k in keys})
 
 
