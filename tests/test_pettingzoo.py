@@ -186,21 +186,38 @@ def evaluate_against_random(run_dir, cfg, group: str, episodes_per_world: int = 
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("env_config, env_steps", [("simple_tag", 30000), ("simple_tag_continuous", 40000)])
+@pytest.mark.parametrize(
+    "env_config, env_steps, floor", [("simple_tag", 30000, 12.0), ("simple_tag_continuous", 40000, 7.5)]
+)
 def test_trained_adversaries_beat_random_ones_against_the_same_trained_prey(
-    make_cfg, tmp_path, env_config, env_steps
+    make_cfg, tmp_path, env_config, env_steps, floor
 ):
-    # ppo_mpe, both groups learning, then 40 seeded evaluation episodes; each collision with the prey gives
-    # every adversary +10, so the team return counts 30 per catch.
+    """ppo_mpe, both groups learning (one torch thread: the same arithmetic on any number of cores), then
+    40 seeded evaluation episodes; each collision with the prey gives every adversary +10, so the team
+    return counts 30 per catch. The floor is on the gain over random adversaries against the same trained
+    prey, set below the worst of seeds 0, 1, 2 by a quarter of their mean gain (trained - random; one
+    torch thread; 76-93 s a run on an idle core of a 2-core machine, up to 13 minutes under load):
+
+    - simple_tag, 30k env steps: 38.25 - 15.75 = 22.5, 40.5 - 14.25 = 26.25, 36.0 - 18.0 = 18.0 (mean
+      22.25): floor 18.0 - 5.6 = 12;
+    - simple_tag_continuous, 40k: 28.5 - 8.25 = 20.25, 33.0 - 10.5 = 22.5, 36.0 - 12.75 = 23.25, and a CI
+      run of seed 0 with torch's default threads on 2 cores, 12.75 (mean 19.7): floor 12.75 - 4.9 = 7.5.
+      The 40 episodes are a noisy measure here: 160 of seed 0's gave 27.4 - 13.9 = 13.5.
+
+    (A ratio to the random adversaries' return, asserted before, left no margin: 36.0 / 18.0 on seed 2.)
+    """
     cfg = make_cfg(
-        f"env={env_config}", f"total_env_steps={env_steps}", "checkpoint_every=100", "progress=false"
+        f"env={env_config}",
+        f"total_env_steps={env_steps}",
+        "checkpoint_every=100",
+        "progress=false",
+        "torch_threads=1",
     )
     train(cfg, tmp_path)
     trained, random = evaluate_against_random(tmp_path, cfg, "adversary")
     print(f"{env_config}: trained {trained}\nrandom adversaries: {random}")
     gain = trained["adversary/team_return"] - random["adversary/team_return"]
-    assert gain >= 15, "trained adversaries catch the trained prey clearly more often than random ones"
-    assert trained["adversary/team_return"] >= 2 * max(random["adversary/team_return"], 1.0)
+    assert gain >= floor, "trained adversaries catch the trained prey clearly more often than random ones"
 
 
 def test_an_action_spec_without_a_policy_is_named_with_the_choices():

@@ -220,6 +220,12 @@ def test_read_tensors_gives_back_what_memmap_wrote(tmp_path):
 # ---------------------------------------------------------------- non-finite updates, budgets
 
 
+def explode_adam(monkeypatch) -> None:
+    """Adam at a learning rate of 1e38 (algo.lr refuses more than 1): one step blows the parameters up."""
+    adam = torch.optim.Adam
+    monkeypatch.setattr(torch.optim, "Adam", lambda params, lr, **kwargs: adam(params, lr=1e38, **kwargs))
+
+
 @pytest.mark.parametrize(
     "overrides",
     [
@@ -229,8 +235,11 @@ def test_read_tensors_gives_back_what_memmap_wrote(tmp_path):
     ],
     ids=["within_the_update", "after_the_update"],
 )
-def test_non_finite_parameters_stop_the_run_before_a_checkpoint_keeps_them(make_cfg, tmp_path, overrides):
-    cfg = make_cfg(*TINY, "algo.lr=1e38", "checkpoint_every=1", *overrides)
+def test_non_finite_parameters_stop_the_run_before_a_checkpoint_keeps_them(
+    make_cfg, tmp_path, monkeypatch, overrides
+):
+    explode_adam(monkeypatch)
+    cfg = make_cfg(*TINY, "checkpoint_every=1", *overrides)
     with pytest.raises(FloatingPointError, match=r"group 'predator'.*non-finite"):
         train(cfg, tmp_path)
     checkpoint = tmp_path / "checkpoints" / "last.pt"
@@ -251,12 +260,13 @@ def test_a_resume_whose_budget_is_met_says_so(make_cfg, tmp_path):
 # ---------------------------------------------------------------- statuses for report and evaluate
 
 
-def test_find_runs_tells_complete_incomplete_and_crashed_runs_apart(make_cfg, tmp_path):
+def test_find_runs_tells_complete_incomplete_and_crashed_runs_apart(make_cfg, tmp_path, monkeypatch):
     train(make_cfg(*TINY, "total_env_steps=400"), tmp_path / "complete")
     train(make_cfg(*TINY, "total_env_steps=400"), tmp_path / "killed")
     RunDir(tmp_path / "killed").write_status("running", iteration=2, iterations=5)  # as SIGKILL leaves it
+    explode_adam(monkeypatch)
     with pytest.raises(FloatingPointError):
-        train(make_cfg(*TINY, "algo.lr=1e38"), tmp_path / "crashed")
+        train(make_cfg(*TINY), tmp_path / "crashed")
     status = {r.path.name: (r.status, r.detail) for r in find_runs([tmp_path])}
     assert status["complete"] == ("complete", "complete: iteration 2 of 2")
     assert status["killed"] == ("incomplete", "killed at iteration 2 of 5")

@@ -40,13 +40,21 @@ def read_rows(run_dir: Path) -> list[dict]:
 
 @pytest.mark.slow
 def test_predators_learn_to_hunt_on_map_20(make_cfg, tmp_path):
-    # 80,000 env steps of ppo_fast, then seeded evaluation episodes of the final policies.
+    """80,000 env steps of ppo_fast (one torch thread: the same arithmetic on any number of cores), then
+    seeded evaluation episodes of the final policies, and of random predators against the same prey.
+
+    Seeds 0, 1, 2 (5-15 minutes a run on a loaded 2-core machine): 433.5, 487.25 and 328.5 hits per
+    episode on 87%, 86% and 84% of attacks; random predators 1.75-2.25 hits on 0.1%. Each floor lies below
+    the worst seed by a quarter of the spread between it and random predators: 328.5 - 0.25 * 326.5 = 247
+    hits (floor 240), 0.84 - 0.25 * 0.84 = 0.63 (floor 0.6).
+    """
     cfg = make_cfg(
         "env.map_size=20",
         "total_env_steps=80000",
         "algo.minibatch_size=2048",
         "checkpoint_every=100",
         "progress=false",
+        "torch_threads=1",
     )
     train(cfg, tmp_path)
     env = make_env("adversarial_pursuit", num_envs=4, seed=123, map_size=20)
@@ -57,9 +65,8 @@ def test_predators_learn_to_hunt_on_map_20(make_cfg, tmp_path):
     env.set_seed(123)
     baseline = mean_records(play(env, random_predators, task))
     print(f"trained: {hunt}\nrandom predators: {baseline}")
-    assert hunt["predator/hit_rate"] >= 0.15, "predators must land at least 15% of their attacks"
-    assert hunt["predator/hits"] > baseline["predator/hits"], "and hit more than random predators"
-    assert hunt["predator/hits"] > 46, "the reference random play scores about 46 hits per episode"
+    assert hunt["predator/hit_rate"] >= 0.6, "predators must land at least 60% of their attacks"
+    assert hunt["predator/hits"] >= 240 > baseline["predator/hits"], "and hit far more than random predators"
 
 
 def test_value_trick_matches_torchrl_gae_with_the_critic():
