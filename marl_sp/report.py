@@ -646,6 +646,12 @@ def markdown_summary(
             + (" (torn metrics.csv)" if r.torn else "")
             for r in left_out or []
         ],
+        *[
+            f"- resumed: `{markdown_text(r.name)}` at iteration {', '.join(map(str, r.resumed_at))} "
+            "(its worlds reseeded there)"
+            for r in runs
+            if r.resumed_at
+        ],
         f"- env: {_distinct(runs, 'env.name')}",
         f"- algo: {_distinct(runs, 'algo.name')}",
         "- mean ± std over seeds; std is the sample std (ddof=1), – with one seed",

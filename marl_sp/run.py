@@ -483,7 +483,14 @@ class RunDir:
         from marl_sp.config import check_value
 
         try:
-            for key, expected in {"iterations": int, "config": dict, "error": str, "signal": str}.items():
+            expected_types = {
+                "iterations": int,
+                "config": dict,
+                "error": str,
+                "signal": str,
+                "resumed_at": list[int],
+            }
+            for key, expected in expected_types.items():
                 check_value(key, status.get(key), expected | None)
         except ValueError as err:
             raise RunDirError(f"{self.status_file}: {err}") from None
@@ -673,6 +680,7 @@ class Run:
     group: str = ""  # label, plus " size=N" when the runs vary selfplay.size
     name: str = ""  # one run: label and seed (and its folder where two would read the same)
     warnings: list[str] = field(default_factory=list)
+    resumed_at: list[int] = field(default_factory=list)  # iterations it resumed at (run.json)
 
     @property
     def complete(self) -> bool:
@@ -789,6 +797,7 @@ def read_run(path: Path) -> Run:
         scheme=str(selfplay.get("name") or "none"),
         role=(selfplay.get("role") or {}).get("name"),
         size=int(size) if isinstance(size, int) else None,
+        resumed_at=list(status.get("resumed_at") or []),
     )
     if kind != "complete":
         run.warnings.append(f"{path}: {detail}")

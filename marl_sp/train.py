@@ -142,17 +142,24 @@ def _train(
     recent = deque(maxlen=cfg.metrics_smoothing_episodes)
     counters = {"iteration": 0, "env_steps": 0, "agent_steps": 0, "wall_s": 0.0}
     restore_checkpoint(run, saved, counters, learners, selfplay, recent)
+    # the iterations this run resumed at (its worlds reseeded there), for run.json and the report
+    resumed_at = [*saved.get("resumed_at", []), saved["iteration"]] if saved else []
     config = OmegaConf.to_container(cfg, resolve=True)  # what ran, derived values included, as plain data
     loggers = [CSVLogger(run.metrics, run.path)] + _extra_loggers(cfg, config, run.path, saved)
 
     def status(state: str, **fields) -> None:
         # the config too: what ran, for report and evaluate
         run.write_status(
-            state, iteration=counters["iteration"], iterations=iterations, config=config, **fields
+            state,
+            iteration=counters["iteration"],
+            iterations=iterations,
+            resumed_at=resumed_at,
+            config=config,
+            **fields,
         )
 
     def save() -> None:
-        save_checkpoint(run, config, counters, learners, selfplay, recent, loggers)
+        save_checkpoint(run, config, counters, learners, selfplay, recent, loggers, resumed_at)
         status("running")
 
     n_agents = sum(len(agents) for agents in env.group_map.values())
@@ -296,7 +303,9 @@ def stop_signals() -> tuple[int, ...]:
     return tuple(signals)
 
 
-def save_checkpoint(run: RunDir, config: dict, counters, learners, selfplay, recent, loggers) -> None:
+def save_checkpoint(
+    run: RunDir, config: dict, counters, learners, selfplay, recent, loggers, resumed_at=()
+) -> None:
     """Everything a resumed run needs, as plain data (loads with ``weights_only=True``).
 
     Snapshot parameters live in the menagerie's folders; the checkpoint lists the members, and only
@@ -313,6 +322,7 @@ def save_checkpoint(run: RunDir, config: dict, counters, learners, selfplay, rec
             "recent_episodes": list(recent),
             "rng": GlobalRNGState().state_dict(),
             "wandb_id": wandb_id,
+            "resumed_at": list(resumed_at),
         }
     )
     for sp in selfplay.values():

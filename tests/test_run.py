@@ -207,6 +207,9 @@ def test_resume_drops_a_row_torn_by_a_kill(make_cfg, tmp_path):
     more = "total_env_steps=800"
     train(make_cfg(*TINY, more), tmp_path, resume_overrides=[more])
     assert iterations(tmp_path) == [1, 2, 3, 4]
+    # run.json and the report say where the run resumed (its worlds reseeded there)
+    assert json.loads((tmp_path / "run.json").read_text())["resumed_at"] == [2]
+    assert find_runs([tmp_path])[0].resumed_at == [2]
 
 
 def test_truncate_logs_keeps_entries_up_to_the_checkpoint_and_whole_lines_only(tmp_path):
