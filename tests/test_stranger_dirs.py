@@ -95,6 +95,8 @@ def test_a_stored_env_module_in_the_run_dir_is_never_imported(received, tmp_path
 
     def pettingzoo_payload(cfg: dict) -> None:
         cfg["env"].update(backend="pettingzoo", name="outputs.day.run.payload", stagger=False)
+        for key in ("map_size", "minimap_mode", "extra_features", "tag_penalty"):  # MAgent2's, refused first
+            cfg["env"].pop(key, None)
 
     edit_stored_config(received, pettingzoo_payload)
     monkeypatch.chdir(tmp_path / "project")
