@@ -17,7 +17,7 @@ TORCH_CPU_INDEX := https://download.pytorch.org/whl/cpu
 # pip prefers 2.13.0+cpu there over the plain 2.13.0: a local label sorts above the bare version.
 TORCH_FLAGS := $(if $(filter cpu,$(TORCH)),--extra-index-url $(TORCH_CPU_INDEX),)
 
-.PHONY: help install lock check-lock run test test-slow test-all bench lint format pilot rllib reproduce clean
+.PHONY: help install lock check-lock run test test-slow test-all bench lint format pilot rllib reproduce publish report clean
 
 help:  ## this list
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F ':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
@@ -106,14 +106,23 @@ rllib: install  ## ppo_rllib on map 45 for 40k env steps, baseline (SELFPLAY=max
 	$(PY) -m marl_sp.train experiment=rllib_cpu selfplay=$(SELFPLAY) hydra.run.dir=$(RLLIB_DIR)/$(SELFPLAY)
 	$(PY) -m marl_sp.report $(RLLIB_DIR) --out $(RLLIB_DIR)/report
 
-# The paper's comparison at CPU scale (about 2.4 hours on 2 cores), its report and cross-play, into docs/results;
-# run again after a kill: it finishes the stopped jobs and skips the complete ones.
-reproduce: install  ## the paper's comparison at CPU scale, into docs/results
+# The paper's comparison at CPU scale, its report and cross-play, into $(REPRO_DIR) (outputs/: a rerun never
+# overwrites what docs/results ships); run again after a kill: it finishes the stopped jobs and skips the
+# complete ones. `make publish` then ships its runs' logs into docs/results/runs and rebuilds docs/results.
+reproduce: install  ## the paper's comparison at CPU scale, into outputs/cpu_repro (make publish: into docs/results)
 	$(PY) -m marl_sp.train -m experiment=cpu_repro hydra.sweep.dir=$(REPRO_DIR)
-	$(PY) -m marl_sp.report $(REPRO_DIR) --out docs/results
-	$(PY) -m marl_sp.evaluate $(REPRO_DIR) --episodes 2 --out docs/results/evaluation \
+	$(PY) -m marl_sp.report $(REPRO_DIR) --out $(REPRO_DIR)/report
+	$(PY) -m marl_sp.evaluate $(REPRO_DIR) --episodes 2 --out $(REPRO_DIR)/evaluation \
 		--gif "$(REPRO_DIR)/experiment=cpu_repro,seed=0,selfplay=max_reward"
-	@echo "results: docs/results (figures, summary.md/.csv, comparisons.csv, gate.csv) and docs/results/evaluation (cross-play)"
+	@echo "results: $(REPRO_DIR)/report and $(REPRO_DIR)/evaluation; make publish ships them into docs/results"
+
+publish: install  ## ship $(REPRO_DIR)'s run logs into docs/results/runs, its cross-play into docs/results/evaluation; make report
+	$(PY) -c "from marl_sp.run import ship_runs; ship_runs('$(REPRO_DIR)', 'docs/results/runs')"
+	rm -rf docs/results/evaluation && cp -r $(REPRO_DIR)/evaluation docs/results/evaluation
+	$(MAKE) report
+
+report: install  ## rebuild every table, CSV and figure of docs/results from its shipped runs (docs/results/runs)
+	$(PY) -m marl_sp.report docs/results/runs --out docs/results
 
 lint: install  ## ruff check and format check
 	$(PY) -m ruff check marl_sp tests benchmarks

@@ -889,3 +889,25 @@ def usable_runs(runs: list[Run], include_incomplete: bool = False) -> list[Run]:
             + ("" if include_incomplete else "; --include-incomplete also uses incomplete ones")
         )
     return keep
+
+
+#: What a shipped run holds: everything the report reads (its rows, its gate's events, its status and
+#: configuration), a few hundred KB a run; checkpoints and snapshots stay behind.
+SHIPPED = ("metrics.csv", "menagerie.jsonl", "run.json")
+
+
+def ship_runs(sweep_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Path]:
+    """Copy each run's ``SHIPPED`` files from a sweep into ``dest``, under the same relative folders, so that
+    ``report`` rebuilds the same tables from ``dest``; every file read within bounds. The folders written."""
+    sweep_dir, dest = Path(sweep_dir), Path(dest)
+    written = []
+    for run in find_runs([sweep_dir]):
+        target = dest / run.path.relative_to(sweep_dir)
+        for name in SHIPPED:
+            source = run.path / name
+            if source.is_file():
+                data = read_file(source, MAX_LOG_BYTES, run.path)
+                with atomic_path(target / name, dest) as tmp:
+                    tmp.write_bytes(data)
+        written.append(target)
+    return written

@@ -556,3 +556,41 @@ def test_verdicts_on_hunting_beside_the_papers_metric_which_says_what_it_counts(
     assert {c["statistic"] for c in comparisons if c["metric"] == "predator/hits_per_agent"} == set(
         evidence.SCALARS
     )
+
+
+# ---------------------------------------------------------------- shipped runs
+
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+TABLES = ("summary.md", "summary.csv", "comparisons.csv", "gate.csv")
+
+
+def test_the_report_rebuilds_byte_for_byte_from_shipped_runs(tmp_path: Path) -> None:
+    """``ship_runs`` keeps what the report reads (rows, gate events, status and config) and nothing else;
+    the tables rebuilt from the shipped copy are the sweep's own, byte for byte."""
+    from marl_sp.run import ship_runs
+
+    sweep = claims_sweep(tmp_path / "sweep", PAPER, seeds=5)
+    for job in sweep.iterdir():
+        config = OmegaConf.to_container(OmegaConf.load(job / ".hydra" / "config.yaml"))
+        (job / "run.json").write_text(json.dumps({"state": "complete", "config": config}))
+    main([str(sweep), "--out", str(tmp_path / "from_sweep"), "--reps", "50"])
+    ship_runs(sweep, tmp_path / "shipped")
+    assert sorted(p.name for p in (tmp_path / "shipped").rglob("*") if p.is_file()) == sorted(
+        ["metrics.csv", "menagerie.jsonl", "run.json"] * 10 + ["metrics.csv", "run.json"] * 5
+    )
+    main([str(tmp_path / "shipped"), "--out", str(tmp_path / "from_shipped"), "--reps", "50"])
+    for name in TABLES:
+        built = (tmp_path / "from_shipped" / name).read_text()
+        assert built == (tmp_path / "from_sweep" / name).read_text().replace(
+            str(sweep), str(tmp_path / "shipped")
+        )
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (RESULTS / "runs").is_dir(), reason="docs/results ships no runs yet")
+def test_docs_results_tables_are_rebuilt_from_its_shipped_runs(tmp_path: Path, monkeypatch) -> None:
+    """``make report``: every table of docs/results comes out of docs/results/runs byte for byte."""
+    monkeypatch.chdir(RESULTS.parents[1])  # the summary names its sweep dir as make report gives it
+    main(["docs/results/runs", "--out", str(tmp_path)])
+    for name in TABLES:
+        assert (tmp_path / name).read_text() == (RESULTS / name).read_text(), name
