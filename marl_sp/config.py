@@ -49,6 +49,7 @@ TARGETS = (
     "marl_sp.selfplay.Role",  # the role of checkpoints from before roles were classes (upgrade_role_config)
     "marl_sp.selfplay.BatchReward",
     "marl_sp.selfplay.SmoothedReward",
+    "marl_sp.selfplay.WindowReward",
     "marl_sp.selfplay.EvaluationReward",
 )
 #: Hydra's instantiation keys besides ``_target_``; their contents are checked like any other.

@@ -195,7 +195,7 @@ def test_resumed_menagerie_drops_snapshots_a_killed_run_wrote_after_its_checkpoi
 
 
 def test_gate_rewards_read_the_batch_the_smoothed_episodes_or_fail_naming_the_choices():
-    from marl_sp.selfplay.rewards import RewardContext, decision_flips, reward_node
+    from marl_sp.selfplay.rewards import RewardContext, WindowReward, reward_node
 
     batch = BatchReward()
     batch.bind(RewardContext("predator", reward_window=2))
@@ -216,7 +216,17 @@ def test_gate_rewards_read_the_batch_the_smoothed_episodes_or_fail_naming_the_ch
     assert reward_node("smoothed")["_target_"] == "marl_sp.selfplay.SmoothedReward"
     with pytest.raises(ValueError, match=r"selfplay.reward='latest': must be one of"):
         reward_node("latest")
-    # decision noise: the share of pairs of re-scorings whose decisions disagree
-    assert decision_flips([True, True, True]) == 0.0
-    assert decision_flips([True, False]) == 1.0
-    assert decision_flips([True, True, False, False]) == pytest.approx(4 / 6)
+    # a window of 2 iterations: the episodes of the last two, however many each held
+    window = WindowReward(iterations=2)
+    window.bind(RewardContext("predator"))
+    window.observe(5.0, [])
+    assert window.score(net) == 5.0
+    for batch_reward, episodes in ((1.0, [10.0, 20.0]), (2.0, []), (3.0, [30.0, 40.0, math.nan])):
+        window.observe(batch_reward, episodes)
+    assert window.score(net) == 35.0
+    again = WindowReward(iterations=2)
+    again.bind(RewardContext("predator"))
+    again.load_state_dict(window.state_dict())
+    assert again.score(net) == 35.0 and reward_node("window")["_target_"] == "marl_sp.selfplay.WindowReward"
+    with pytest.raises(ValueError, match=r"selfplay.reward.iterations=0: must be an integer >= 1"):
+        WindowReward(iterations=0)

@@ -5,7 +5,7 @@
 from marl_sp.selfplay.actor import SelfPlayActor
 from marl_sp.selfplay.gates import FIFOGate, Gate, MaxRewardGate, RewardMarginGate
 from marl_sp.selfplay.menagerie import Menagerie, Snapshot
-from marl_sp.selfplay.rewards import BatchReward, EvaluationReward, GateReward, SmoothedReward
+from marl_sp.selfplay.rewards import BatchReward, EvaluationReward, GateReward, SmoothedReward, WindowReward
 from marl_sp.selfplay.roles import FrozenRole, Opponents, Restart, Role, Teammates
 from marl_sp.selfplay.samplers import (
     DeltaUniformSampler,
@@ -22,6 +22,7 @@ __all__ = [
     "EvaluationReward",
     "GateReward",
     "SmoothedReward",
+    "WindowReward",
     "DeltaUniformSampler",
     "FIFOGate",
     "FrozenRole",

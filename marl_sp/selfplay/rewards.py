@@ -1,10 +1,12 @@
 """What the gate reads as a candidate's reward (``selfplay.reward``, ``conf/selfplay/reward/``).
 
 The paper's gate compares "the reward" of the current policy with the menagerie's; which number that is
-changes how often its decision is noise. Three readings:
+changes how often its decision is noise. Four readings:
 
 - ``batch``: the mean episode return per agent of the agents the candidate controlled in the batch it
   collected (``SelfPlay.own_reward``), averaged over the last ``selfplay.reward_window`` batches;
+- ``window``: the mean over the episodes that ended in the last ``iterations`` iterations (RLlib's 100
+  episodes at the paper's 8 an iteration: 12.5);
 - ``smoothed``: RLlib's ``policy_reward_mean``, the mean ``<group>/reward_per_agent`` (the current
   policy's agents only) over the last ``metrics_smoothing_episodes`` finished episodes: the paper's most
   plausible reading. It lags: those episodes were played by the last few iterations' policies;
@@ -30,6 +32,7 @@ from torch import nn
 REWARDS = {
     "batch": "marl_sp.selfplay.BatchReward",
     "smoothed": "marl_sp.selfplay.SmoothedReward",
+    "window": "marl_sp.selfplay.WindowReward",
     "evaluation": "marl_sp.selfplay.EvaluationReward",
 }
 
@@ -115,6 +118,41 @@ class SmoothedReward(GateReward):
         self.last_batch = state.get("last_batch", math.nan)
 
 
+class WindowReward(SmoothedReward):
+    """The mean ``<group>/reward_per_agent`` of the episodes that ended in the last ``iterations``
+    iterations; until the first episode ends, the candidate's batch reward.
+
+    A window counted in iterations, not episodes: RLlib's 100 episodes span 12.5 iterations at the paper's 8
+    episodes an iteration, but 50 at ``ppo_fast``'s 2, where they mostly hold earlier policies' play.
+    """
+
+    name = "window"
+
+    def __init__(self, iterations: int = 12) -> None:
+        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+            raise ValueError(f"selfplay.reward.iterations={iterations!r}: must be an integer >= 1")
+        self.iterations = iterations
+
+    def bind(self, context: RewardContext) -> None:
+        super().bind(context)
+        self.windows: deque[list[float]] = deque(maxlen=self.iterations)
+
+    def observe(self, batch_reward: float, episode_rewards: Sequence[float]) -> None:
+        self.last_batch = batch_reward
+        self.windows.append([r for r in episode_rewards if not math.isnan(r)])
+
+    def score(self, candidate: nn.Module) -> float:
+        rewards = [r for window in self.windows for r in window]
+        return sum(rewards) / len(rewards) if rewards else self.last_batch
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"windows": [list(w) for w in self.windows], "last_batch": self.last_batch}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.windows.extend(state.get("windows", []))
+        self.last_batch = state.get("last_batch", math.nan)
+
+
 class EvaluationReward(GateReward):
     """``episodes`` seeded episodes of the candidate against the other groups' current policies.
 
@@ -163,14 +201,3 @@ def reward_node(value: Any) -> Any:
             raise ValueError(f"selfplay.reward={value!r}: must be one of {sorted(REWARDS)}")
         return {"_target_": REWARDS[value]}
     return value
-
-
-def decision_flips(decisions: Sequence[bool]) -> float:
-    """The decision noise of a gate reward: over the decisions the gate took on repeated scorings of the
-    same candidate against the same menagerie, the share of pairs of scorings that disagree (0: always the
-    same decision; 0.5: a coin flip)."""
-    n = len(decisions)
-    if n < 2:
-        return math.nan
-    admits = sum(bool(d) for d in decisions)
-    return admits * (n - admits) / (n * (n - 1) / 2)
