@@ -50,8 +50,18 @@ def sweep(tmp_path: Path, launcher: str) -> Path:
 
 
 def final_values(run_dir: Path, metric: str) -> float:
-    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
-    return [float(r[metric]) for r in rows if r.get(metric)][-1]
+    """The report's final value, by hand: the mean over the last 10% of the run's episodes, from the
+    per-iteration means (``<metric>_iter``) weighted by the episodes that ended in each iteration."""
+    rows = [r for r in csv.DictReader((run_dir / "metrics.csv").open()) if r.get(f"{metric}_iter")]
+    values = [float(r[f"{metric}_iter"]) for r in rows]
+    episodes = [float(r["episodes_this_iteration"]) for r in rows]
+    share, taken, total = 0.1 * sum(episodes), 0.0, 0.0
+    for value, count in zip(reversed(values), reversed(episodes), strict=True):
+        take = min(count, share - taken)
+        if take <= 0:
+            break
+        total, taken = total + take * value, taken + take
+    return total / taken
 
 
 @pytest.mark.slow
