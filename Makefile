@@ -6,6 +6,7 @@ STAMP := .venv/.installed-stamp
 LOCK := requirements.lock
 EXTRAS := dev,ray
 REPRO_DIR ?= outputs/cpu_repro
+SIZE_DIR ?= outputs/size_study
 PILOT_DIR ?= outputs/role_pilot
 RLLIB_DIR ?= outputs/rllib_cpu
 DEVICE ?= cpu
@@ -17,7 +18,8 @@ TORCH_CPU_INDEX := https://download.pytorch.org/whl/cpu
 # pip prefers 2.13.0+cpu there over the plain 2.13.0: a local label sorts above the bare version.
 TORCH_FLAGS := $(if $(filter cpu,$(TORCH)),--extra-index-url $(TORCH_CPU_INDEX),)
 
-.PHONY: help install lock check-lock run test test-slow test-all bench lint format pilot rllib reproduce publish report clean
+.PHONY: help install lock check-lock run test test-slow test-all bench lint format pilot rllib reproduce publish report
+.PHONY: size-study publish-size clean
 
 help:  ## this list
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F ':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
@@ -116,13 +118,29 @@ reproduce: install  ## the paper's comparison at CPU scale, into outputs/cpu_rep
 		--gif "$(REPRO_DIR)/experiment=cpu_repro,seed=0,selfplay=max_reward"
 	@echo "results: $(REPRO_DIR)/report and $(REPRO_DIR)/evaluation; make publish ships them into docs/results"
 
+# $(call ship,SWEEP,DOCS): copy a sweep's run logs (what the report reads) into DOCS/runs;
+# $(call rebuild,DOCS): rebuild DOCS's tables, CSVs and figures from DOCS/runs alone.
+ship = $(PY) -c "from marl_sp.run import ship_runs; ship_runs('$(1)', '$(2)/runs')"
+rebuild = $(PY) -m marl_sp.report $(1)/runs --out $(1)
+
 publish: install  ## ship $(REPRO_DIR)'s run logs into docs/results/runs, its cross-play into docs/results/evaluation; make report
-	$(PY) -c "from marl_sp.run import ship_runs; ship_runs('$(REPRO_DIR)', 'docs/results/runs')"
+	$(call ship,$(REPRO_DIR),docs/results)
 	rm -rf docs/results/evaluation && cp -r $(REPRO_DIR)/evaluation docs/results/evaluation
 	$(MAKE) report
 
 report: install  ## rebuild every table, CSV and figure of docs/results from its shipped runs (docs/results/runs)
-	$(PY) -m marl_sp.report docs/results/runs --out docs/results
+	$(call rebuild,docs/results)
+
+# The menagerie-size study (conf/experiment/size_study.yaml: about 2.8 hours on 2 cores) and its report,
+# into $(SIZE_DIR); run again after a kill: it finishes the stopped jobs and skips the complete ones.
+size-study: install  ## max-reward at menagerie sizes 1, 3, 10, 30 x 5 seeds, into outputs/size_study (make publish-size: into docs/results/size)
+	$(PY) -m marl_sp.train -m experiment=size_study hydra.sweep.dir=$(SIZE_DIR)
+	$(PY) -m marl_sp.report $(SIZE_DIR) --out $(SIZE_DIR)/report
+	@echo "results: $(SIZE_DIR)/report; make publish-size ships them into docs/results/size"
+
+publish-size: install  ## ship $(SIZE_DIR)'s run logs into docs/results/size/runs and rebuild docs/results/size from them
+	$(call ship,$(SIZE_DIR),docs/results/size)
+	$(call rebuild,docs/results/size)
 
 lint: install  ## ruff check and format check
 	$(PY) -m ruff check marl_sp tests benchmarks

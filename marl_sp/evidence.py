@@ -256,6 +256,32 @@ def run_scalars(curve: Curve) -> dict[str, float]:
     }
 
 
+def neighbour_improvements(
+    by_size: dict[int, list[float]], reps: int = REPS, seed: int = SEED
+) -> list[tuple[int, int, Interval]]:
+    """For each pair of neighbouring sizes (a < b, in size order), P(a run at b beats one at a) with its
+    CI (``probability_of_improvement``): whether growing the menagerie from a to b helps."""
+    sizes = sorted(by_size)
+    return [
+        (a, b, probability_of_improvement(by_size[b], by_size[a], reps, seed))
+        for a, b in zip(sizes, sizes[1:], strict=False)
+    ]
+
+
+def sampled_age(events: list[dict[str, Any]]) -> float:
+    """The mean age, in iterations, of the members a run's sampler drew: over its ``sample`` events (of
+    one group, in log order), the sample's iteration minus the iteration of the sampled snapshot's
+    ``admit`` event (when it was taken); NaN without a sample of an admitted snapshot."""
+    taken: dict[int, int] = {}
+    ages = []
+    for e in events:
+        if e["event"] == "admit":
+            taken[e["id"]] = e["iteration"]
+        elif e["event"] == "sample" and e.get("id") in taken:
+            ages.append(e["iteration"] - taken[e["id"]])
+    return float(np.mean(ages)) if ages else math.nan
+
+
 def mean_interval(values: Any) -> Interval:
     """The mean of a few values (a policy's score over seeded episodes) with its Student-t 95% CI; the
     interval is NaN with fewer than two values."""

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import math
 import warnings
+from collections.abc import Iterable
 from functools import reduce
 from pathlib import Path
 from typing import Any
@@ -315,13 +316,22 @@ GATE_FIELDS = (
     "evictions",
     "first_reject_iteration",
     "first_reject_env_steps",
+    "sampled_age_iterations",
+    "sampled_age_env_steps",
 )
 
 
 def gate_events(run: Run) -> list[dict[str, Any]]:
-    """The admit, reject and evict events of a run's ``menagerie.jsonl`` (none for a baseline)."""
+    """The admit, reject, evict and sample events of a run's ``menagerie.jsonl`` (none for a baseline)."""
     records = read_events(RunDir(run.path).menagerie_log, run.path)
-    return [r for r in records if r["event"] in ("admit", "reject", "evict")]
+    return [r for r in records if r["event"] in ("admit", "reject", "evict", "sample")]
+
+
+def frames_per_batch(run: Run) -> float:
+    """The env steps of one of the run's iterations (``algo.frames_per_batch``); NaN if its config has
+    none."""
+    steps = _get(run.config, "algo.frames_per_batch")
+    return math.nan if steps is None else float(steps)
 
 
 def _steps_at(run: Run, iteration: int) -> float:
@@ -336,7 +346,8 @@ def _steps_at(run: Run, iteration: int) -> float:
 def gate_rows(runs: list[Run]) -> list[dict[str, Any]]:
     """The rows of gate.csv: per self-play run and self-play group, what the gate did with the candidates
     (the policy after each update): admitted, rejected, and the members it evicted. The initial policy,
-    admitted at iteration 0 before any gate, counts in neither ``candidates`` nor ``admits``."""
+    admitted at iteration 0 before any gate, counts in neither ``candidates`` nor ``admits``. The sampled
+    member's age: ``evidence.sampled_age``, in iterations and in env steps."""
     rows = []
     for run in runs:
         if run.scheme == "none":
@@ -347,6 +358,7 @@ def gate_rows(runs: list[Run]) -> list[dict[str, Any]]:
             admits = sum(e["event"] == "admit" and e["iteration"] > 0 for e in mine)
             rejects = [e for e in mine if e["event"] == "reject"]
             first = rejects[0]["iteration"] if rejects else None
+            age = evidence.sampled_age(mine)
             rows.append(
                 {
                     "run": run.name,
@@ -359,9 +371,84 @@ def gate_rows(runs: list[Run]) -> list[dict[str, Any]]:
                     "evictions": sum(e["event"] == "evict" for e in mine),
                     "first_reject_iteration": first,
                     "first_reject_env_steps": math.nan if first is None else _steps_at(run, first),
+                    "sampled_age_iterations": age,
+                    "sampled_age_env_steps": age * frames_per_batch(run),
                 }
             )
     return rows
+
+
+# ---------------------------------------------------------------- menagerie size
+
+#: gate.csv's columns that the size study summarizes per menagerie size.
+SIZE_GATE = ("admits", "rejects", "sampled_age_iterations", "sampled_age_env_steps")
+#: Per key (a label, or a label and a policy group), per menagerie size, per statistic: a value per run.
+BySize = dict[Any, dict[int, dict[str, list[float]]]]
+
+
+def _by_size(items: Iterable[tuple[Any, int, dict[str, float]]]) -> BySize:
+    """(key, size, a run's statistics) triples gathered into a list per key, size and statistic, sizes
+    in increasing order."""
+    out: BySize = {}
+    for key, size, values in items:
+        cell = out.setdefault(key, {}).setdefault(size, {})
+        for name, value in values.items():
+            cell.setdefault(name, []).append(value)
+    return {key: dict(sorted(sizes.items())) for key, sizes in out.items()}
+
+
+def size_scalars(runs: list[Run], metric: str) -> BySize:
+    """Per self-play label and menagerie size, the per-run scalars (``evidence.run_scalars``) of a metric
+    over the seeds that have it."""
+    return _by_size(
+        (r.label, r.size, evidence.run_scalars(curve(r, metric)))
+        for r in runs
+        if r.scheme != "none" and r.size is not None and has_metric(r, metric)
+    )
+
+
+def size_gate(runs: list[Run], gate: list[dict[str, Any]]) -> BySize:
+    """Per (self-play label, policy group) and menagerie size, gate.csv's ``SIZE_GATE`` columns over its
+    runs."""
+    by_name = {r.name: r for r in runs}
+    return _by_size(
+        (
+            (by_name[row["run"]].label, row["policy_group"]),
+            by_name[row["run"]].size,
+            {k: row[k] for k in SIZE_GATE},
+        )
+        for row in gate
+        if by_name[row["run"]].size is not None
+    )
+
+
+def size_iqms(
+    values: BySize, statistics: tuple[str, ...], reps: int = evidence.REPS, seed: int = evidence.SEED
+) -> dict[Any, dict[int, dict[str, evidence.Interval]]]:
+    """Per key and size, the IQM over runs with its 95% CI of each of ``statistics``."""
+    return {
+        key: {
+            size: {name: evidence.iqm(cell[name], reps, seed) for name in statistics}
+            for size, cell in sizes.items()
+        }
+        for key, sizes in values.items()
+    }
+
+
+def history_spans(runs: list[Run]) -> dict[int, set[int]]:
+    """Per menagerie size N, the env steps of history N members span at least: one candidate per
+    ``selfplay.gate_every`` iterations of ``algo.frames_per_batch`` env steps, N x gate_every x
+    frames_per_batch: a value per distinct setting among the runs of that size whose configs have
+    frames_per_batch (none: unknown)."""
+    spans: dict[int, set[int]] = {}
+    for r in runs:
+        if r.scheme != "none" and r.size is not None:
+            gate_every = _get(r.config, "selfplay.gate_every") or 1  # SelfPlay's default
+            span = r.size * gate_every * frames_per_batch(r)
+            known = spans.setdefault(r.size, set())
+            if not math.isnan(span):
+                known.add(int(span))
+    return dict(sorted(spans.items()))
 
 
 # ---------------------------------------------------------------- figures
@@ -483,36 +570,53 @@ def plot_fig3(runs: list[Run], path: Path, metric: str = REWARD) -> Path:
     return path
 
 
-def plot_menagerie_size(runs: list[Run], path: Path, metric: str = REWARD) -> Path:
-    """Final value (mean ± std over seeds) against menagerie size, one line per scheme; baseline as a band."""
-    fig = Figure(figsize=(7, 5), layout="constrained")
-    ax = fig.add_subplot()
-    selfplay = [r for r in runs if r.scheme != "none" and r.size is not None and has_metric(r, metric)]
-    labels = list(dict.fromkeys(r.label for r in selfplay))
-    styles = _styles(list(dict.fromkeys(r.label for r in runs)))  # the styles fig2 gives these labels
-    for label in labels:
-        by_size: dict[int, list[float]] = {}
-        for r in selfplay:
-            if r.label == label:
-                by_size.setdefault(r.size, []).append(evidence.final(curve(r, metric)))
-        sizes = sorted(by_size)
-        spread = [_mean_std(by_size[s]) for s in sizes]
-        means, stds = zip(*spread, strict=True)
-        ax.errorbar(sizes, means, yerr=stds, capsize=4, label=label, **styles[label])
-    baseline = [
-        evidence.final(curve(r, metric)) for r in runs if r.scheme == "none" and has_metric(r, metric)
-    ]
-    if baseline:
-        mean, std = _mean_std(baseline)
-        ax.axhline(mean, color="gray", ls="--", label=f"baseline (none), n={len(baseline)}")
-        ax.axhspan(mean - std, mean + std, color="gray", alpha=0.15, lw=0)
-    ax.set_xticks(selfplay_sizes(runs))
-    ax.set_title(f"Final {metric} vs menagerie size (mean ± std over seeds)", fontsize=10)
-    ax.set_xlabel("menagerie size (snapshots)")
-    ax.set_ylabel(metrics_of(runs)[metric].ylabel)
-    ax.grid(True, alpha=0.3)
-    _thousands(ax.yaxis)
-    ax.legend(fontsize=8)
+#: The two rows of menagerie_size.png and of the size section: the final value and the time-averaged one.
+SIZE_STATISTICS = {"final": "final", "auc": "time-averaged (AUC)"}
+
+
+def plot_menagerie_size(
+    runs: list[Run], path: Path, reps: int = evidence.REPS, seed: int = evidence.SEED
+) -> Path:
+    """The IQM over seeds with its 95% CI against menagerie size (log scale), one line per self-play
+    scheme, the baseline's as a band: a column per metric with a title in fig2, a row for the final value
+    and one for the AUC."""
+    titled = [m for m in metrics_of(runs).values() if m.title and any(has_metric(r, m.key) for r in runs)]
+    styles = _styles(list(dict.fromkeys(r.label for r in runs)))  # the colours fig2 gives these labels
+    sizes = selfplay_sizes(runs)
+    fig = Figure(figsize=(6 * len(titled), 8), layout="constrained")
+    axes = fig.subplots(2, len(titled), squeeze=False)
+    for j, metric in enumerate(titled):
+        values = size_scalars(runs, metric.key)
+        iqms = size_iqms(values, tuple(SIZE_STATISTICS), reps, seed)
+        baseline = scalars_of([r for r in runs if r.scheme == "none"], metric.key)
+        for i, (statistic, name) in enumerate(SIZE_STATISTICS.items()):
+            ax = axes[i, j]
+            for label, by_size in iqms.items():
+                xs = list(by_size)
+                got = [by_size[x][statistic] for x in xs]
+                points = np.array([p.point for p in got])
+                yerr = np.array([points - [p.low for p in got], [p.high for p in got] - points])
+                n = sum(len(cell[statistic]) for cell in values[label].values())
+                shown = f"{label}, n={n} runs over {len(xs)} sizes"
+                ax.errorbar(xs, points, yerr=yerr, capsize=4, label=shown, **styles[label])
+            for group, scores in baseline.items():
+                b = evidence.iqm(scores[statistic], reps, seed)
+                ax.axhline(b.point, color="gray", ls="--", label=f"{group}, n={len(scores[statistic])} seeds")
+                ax.axhspan(b.low, b.high, color="gray", alpha=0.15, lw=0)
+            ax.set_xscale("log")
+            ax.set_xticks(sizes, [str(x) for x in sizes])
+            ax.minorticks_off()
+            ax.set_title(f"{metric.title}: {name}", fontsize=9)
+            ax.set_xlabel("menagerie size (snapshots, log scale)")
+            ax.set_ylabel(metric.ylabel)
+            ax.grid(True, alpha=0.3)
+            _thousands(ax.yaxis)
+            ax.legend(fontsize=8)
+    fig.suptitle(
+        f"IQM over seeds against menagerie size, bars its 95% stratified-bootstrap CI; top: the final value "
+        f"(last {evidence.FINAL:.0%} of the episodes), bottom: the AUC (all of them)",
+        fontsize=9,
+    )
     fig.savefig(path, dpi=120)
     return path
 
@@ -681,9 +785,80 @@ def markdown_summary(
         shown = [c for c in compared or [] if c["metric"] == metric]
         if shown:
             lines += _comparisons_table(shown, metric, list(groups_of(runs)))
+    if len(selfplay_sizes(runs)) > 1:
+        lines += _size_section(runs, gate or [], reps, seed)
     if gate is not None:
         lines += _gate_table(gate)
     return "\n".join(lines) + "\n"
+
+
+def _size_section(runs: list[Run], gate: list[dict[str, Any]], reps: int, seed: int) -> list[str]:
+    """Per menagerie size: the IQMs of the claims' metrics, P(improvement) between neighbouring sizes, the
+    gate's activity and the sampled member's age, and what a size means in env steps of history."""
+    spans = "; ".join(
+        f"size {size}: "
+        + (" or ".join(f"≥ {x:,}" for x in sorted(xs)) or "unknown (no algo.frames_per_batch)")
+        for size, xs in history_spans(runs).items()
+    )
+    out = [
+        "",
+        "## Menagerie size (menagerie_size.png)",
+        "",
+        "The gate judges one candidate (the current policy) every `selfplay.gate_every` iterations of "
+        "`algo.frames_per_batch` env steps, so a menagerie of N members spans at least N x gate_every x "
+        "frames_per_batch env steps of training history, N candidates' worth (more once the gate "
+        "rejects); size 1 holds the newest admitted policy only. From these runs' configs, in env steps: "
+        f"{spans}.",
+        "",
+        "IQM over seeds [95% CI]; P(b > a): the probability that a run at size b beats one at the smaller "
+        "neighbouring size a, with its 95% CI.",
+    ]
+    for metric in claims_metrics(runs):
+        values = size_scalars(runs, metric)
+        if not values:
+            continue
+        iqms = size_iqms(values, tuple(SIZE_STATISTICS), reps, seed)
+        out += [
+            "",
+            f"### `{metric}` per size",
+            "",
+            "| scheme | size | seeds | final IQM [95% CI] | AUC IQM [95% CI] |",
+            "|---|---:|---:|---:|---:|",
+        ]
+        for label, by_size in iqms.items():
+            for size, got in by_size.items():
+                seeds = len(values[label][size]["final"])
+                out.append(f"| {markdown_text(label)} | {size} | {seeds} | {got['final']} | {got['auc']} |")
+        out += ["", "| scheme | a → b | P(b > a), final | P(b > a), AUC |", "|---|---|---:|---:|"]
+        for label, by_size in values.items():
+            final, auc = (
+                evidence.neighbour_improvements({k: v[name] for k, v in by_size.items()}, reps, seed)
+                for name in ("final", "auc")
+            )
+            for (a, b, p_final), (_, _, p_auc) in zip(final, auc, strict=True):
+                out.append(f"| {markdown_text(label)} | {a} → {b} | {p_final} | {p_auc} |")
+    activity = size_iqms(size_gate(runs, gate), SIZE_GATE, reps, seed)
+    if activity:
+        out += [
+            "",
+            "### Gate activity per size (gate.csv)",
+            "",
+            "IQM over runs [95% CI] of the gate's admits and rejects, and of the sampled member's age: per "
+            "run, the mean over its draws (`sample` events of `menagerie.jsonl`) of the draw's iteration "
+            "minus the iteration its snapshot was taken at (its `admit` event's), in iterations and in env "
+            "steps.",
+            "",
+            "| scheme | group | size | runs | admits | rejects | sampled age (iterations) "
+            "| sampled age (env steps) |",
+            "|---|---|---:|---:|---:|---:|---:|---:|",
+        ]
+        counts = size_gate(runs, gate)
+        for (label, group), by_size in activity.items():
+            for size, got in by_size.items():
+                n = len(counts[label, group][size]["admits"])
+                cells = " | ".join(str(got[k]) for k in SIZE_GATE)
+                out.append(f"| {markdown_text(label)} | {markdown_text(group)} | {size} | {n} | {cells} |")
+    return out
 
 
 def _claims_section(
@@ -873,7 +1048,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     rows = summarize(runs, thresholds, reps, seed)
     written = [plot_fig2(runs, output("fig2.png")), plot_fig3(runs, output("fig3.png"))]
     if len(selfplay_sizes(runs)) > 1:
-        written.append(plot_menagerie_size(runs, output("menagerie_size.png")))
+        written.append(plot_menagerie_size(runs, output("menagerie_size.png"), reps, seed))
     written.append(plot_profiles(runs, output("profiles.png"), reps, seed))
     compared = comparisons(runs, judged, reps, seed)
     claims = {metric: paper_claims(runs, metric, reps, seed, args.min_seeds) for metric in judged}

@@ -594,3 +594,141 @@ def test_docs_results_tables_are_rebuilt_from_its_shipped_runs(tmp_path: Path, m
     main(["docs/results/runs", "--out", str(tmp_path)])
     for name in TABLES:
         assert (tmp_path / name).read_text() == (RESULTS / name).read_text(), name
+
+
+# ---------------------------------------------------------------- the menagerie-size study
+
+SIZES = (1, 3, 10, 30)
+SIZE_FINAL = {1: 0, 3: 10, 10: 20, 30: 22}  # size 30's seeds overlap size 10's: a P strictly inside (0, 1)
+SIZE_BATCH = 500  # env steps an iteration: not the default 1,000, so that the env-step columns read it
+
+
+def sampled_lag(size: int, seed: int) -> int:
+    """How many iterations old the snapshot is that each of a run's draws after the first takes."""
+    return 2 * SIZES.index(size) + seed % 2
+
+
+def size_rejects(size: int, seed: int) -> int:
+    return (seed + SIZES.index(size)) % 3
+
+
+def size_sweep(root: Path) -> Path:
+    """4 sizes x 5 seeds of max-reward self-play and 5 baseline seeds. Each run logs, over 20 iterations
+    of one episode, 0 for its first 10 and ``SIZE_FINAL[size] + seed`` for its last 10 (so its final value
+    is that and its AUC half of it), the hits per predator reversed; and a menagerie log with
+    ``size_rejects`` rejects at iterations 1, 2, an admission at every other iteration, the initial draw
+    at iteration 0 and from iteration 10 on a draw each iteration of the snapshot taken ``sampled_lag``
+    iterations before."""
+    for scheme, sizes in (("none", (None,)), ("max_reward", SIZES)):
+        for size in sizes:
+            for seed in range(5):
+                job = root / f"selfplay={scheme},selfplay.size={size},seed={seed}"
+                config = job_config(scheme, seed, size=size)
+                config["algo"]["frames_per_batch"] = SIZE_BATCH
+                late = SIZE_FINAL[size] + seed if size else 5.0
+                rows = [
+                    {
+                        "iteration": i,
+                        "env_steps": SIZE_BATCH * i,
+                        "episode_reward_mean_iter": 0.0 if i <= 10 else late,
+                        "predator/hits_per_agent_iter": 100.0 - (0.0 if i <= 10 else late),
+                        ENDED: 1,
+                    }
+                    for i in range(1, 21)
+                ]
+                write_job(job, config, rows)
+                if size is None:
+                    continue
+                events = [("admit", 0, 0), ("sample", 0, 0)]
+                for i in range(1, 21):
+                    events.append(("reject" if i <= size_rejects(size, seed) else "admit", i, i))
+                    if i >= 10:
+                        events.append(("sample", i, i - sampled_lag(size, seed)))
+                (job / "menagerie.jsonl").write_text(
+                    "".join(
+                        json.dumps({"iteration": i, "group": "predator", "event": e, "id": snapshot}) + "\n"
+                        for e, i, snapshot in events
+                    )
+                )
+    return root
+
+
+def iqm_of_five(values: list[float]) -> float:
+    """The interquartile mean of five runs: the mean of the middle three."""
+    assert len(values) == 5
+    return statistics.mean(sorted(values)[1:4])
+
+
+def test_a_size_sweep_reports_iqms_neighbours_and_sampled_ages_per_size(tmp_path: Path) -> None:
+    from marl_sp.report import size_gate, size_iqms, size_scalars
+
+    sweep = size_sweep(tmp_path / "sweep")
+    out = tmp_path / "out"
+    main([str(sweep), "--out", str(out), "--reps", "50"])
+    assert (out / "menagerie_size.png").stat().st_size > 0
+
+    runs = load_runs(sweep)
+    iqms = size_iqms(size_scalars(runs, "episode_reward_mean"), ("final", "auc"), reps=50)
+    assert list(iqms) == ["max_reward"] and list(iqms["max_reward"]) == list(SIZES)
+    for size, got in iqms["max_reward"].items():
+        finals = [SIZE_FINAL[size] + seed for seed in range(5)]
+        assert got["final"].point == pytest.approx(iqm_of_five(finals))
+        assert got["auc"].point == pytest.approx(iqm_of_five([x / 2 for x in finals]))
+        assert got["final"].low <= got["final"].point <= got["final"].high
+
+    # gate.csv: each run's rejects and the sampled member's mean age (the first draw, at iteration 0, is of
+    # the initial policy: age 0; the 11 after it each sampled_lag old), in iterations and in env steps
+    gate = {(int(r["seed"]), r["label"]): r for r in read_rows(out / "gate.csv")}
+    assert len(gate) == 4 * 5
+    for size in SIZES:
+        for seed in range(5):
+            row = gate[seed, f"max_reward size={size}"]
+            age = 11 * sampled_lag(size, seed) / 12
+            assert int(row["rejects"]) == size_rejects(size, seed)
+            assert float(row["sampled_age_iterations"]) == pytest.approx(age)
+            assert float(row["sampled_age_env_steps"]) == pytest.approx(SIZE_BATCH * age)
+    activity = size_iqms(size_gate(runs, list(gate.values())), ("rejects", "sampled_age_iterations"), reps=50)
+    for size, got in activity["max_reward", "predator"].items():
+        ages = [11 * sampled_lag(size, seed) / 12 for seed in range(5)]
+        assert got["sampled_age_iterations"].point == pytest.approx(iqm_of_five(ages))
+        assert got["rejects"].point == pytest.approx(iqm_of_five([size_rejects(size, s) for s in range(5)]))
+
+    section = (out / "summary.md").read_text().split("## Menagerie size")[1].split("\n## ")[0]
+    assert "size 1: ≥ 500; size 3: ≥ 1,500; size 10: ≥ 5,000; size 30: ≥ 15,000" in section
+    assert (
+        "### `episode_reward_mean` per size" in section
+        and "### `predator/hits_per_agent` per size" in section
+    )
+    reward = section.split("### `predator/hits_per_agent`")[0]
+    # sizes 1, 3, 10 never overlap: P = 1 on both statistics; 30 vs 10 by hand: pairs of seeds (x, y) with
+    # 22 + x > 20 + y, ties half, of 25
+    for a, b in ((1, 3), (3, 10)):
+        assert (
+            f"| max_reward | {a} → {b} | 1.00 [1.00, 1.00] (degenerate) | 1.00 [1.00, 1.00] (degenerate) |"
+            in reward
+        )
+    poi = sum((x + 2 > y) + 0.5 * (x + 2 == y) for x in range(5) for y in range(5)) / 25
+    line = next(x for x in reward.splitlines() if x.startswith("| max_reward | 10 → 30 |"))
+    assert line.split(" | ")[2].startswith(f"{poi:.3f} [")  # the same P on the AUC: half of each value
+    assert line.split(" | ")[3].startswith(f"{poi:.3f} [")
+    iqm = iqms["max_reward"][30]["final"]
+    assert f"| max_reward | 30 | 5 | {iqm} |" in reward
+    gate_lines = [x for x in section.splitlines() if x.startswith("| max_reward | predator |")]
+    assert len(gate_lines) == 4
+
+
+def test_the_size_study_preset_sweeps_sizes_and_seeds_on_the_main_studys_settings() -> None:
+    from hydra import compose, initialize_config_dir
+
+    conf = str(Path(__file__).resolve().parents[1] / "conf")
+    with initialize_config_dir(config_dir=conf, version_base=None):
+        study = compose("config", ["experiment=size_study"], return_hydra_config=True)
+        main_study = compose("config", ["experiment=cpu_repro"], return_hydra_config=True)
+    assert dict(study.hydra.sweeper.params) == {
+        "seed": "0,1,2,3,4",
+        "selfplay": "max_reward",
+        "selfplay.size": "1,3,10,30",
+    }
+    for key in ("env", "algo", "total_env_steps", "checkpoint_every", "torch_threads", "progress"):
+        assert study[key] == main_study[key], key
+    assert study.hydra.launcher == main_study.hydra.launcher
