@@ -3,12 +3,14 @@
 Reads every run dir up to 3 levels below the sweep dir (``marl_sp.run.find_runs``: crashed, incomplete and
 torn runs are named in a warning line and left out unless ``--include-incomplete``) and writes
 ``fig2.png`` (mean ± std over seeds per label, as the paper's Fig. 2), ``fig3.png`` (every trial per label,
-as Fig. 3), ``menagerie_size.png`` (when the sweep varies ``selfplay.size``), ``profiles.png`` (performance
-profiles of the final values over seeds), ``summary.md`` / ``summary.csv`` (final, best, steps to a threshold,
-collapse, and the IQM of the final value and of the area under the curve with 95% CIs, per label and
-metric), ``comparisons.csv`` (the probability of improvement of each label over each other, with its CI),
-the paper's claims with a verdict each in ``summary.md``, and the gate's activity per run in ``gate.csv``
-and ``gate.png``. The statistics and the verdict rules are in ``marl_sp.evidence``.
+as Fig. 3), ``menagerie_size.png`` and a menagerie-size section in ``summary.md`` (when the sweep varies
+``selfplay.size``: per size the IQMs, P(improvement) between neighbouring sizes, the gate's activity and
+the sampled member's age), ``profiles.png`` (performance profiles of the final values over seeds),
+``summary.md`` / ``summary.csv`` (final, best, steps to a threshold, collapse, and the IQM of the final
+value and of the area under the curve with 95% CIs, per label and metric), ``comparisons.csv`` (the
+probability of improvement of each label over each other, with its CI), the paper's claims with a verdict
+each in ``summary.md``, and the gate's activity per run in ``gate.csv`` and ``gate.png``. The statistics
+and the verdict rules are in ``marl_sp.evidence``.
 """
 
 from __future__ import annotations
@@ -739,7 +741,7 @@ def markdown_summary(
 ) -> str:
     """summary.md: a header, the runs left out and why, the definitions, the paper's claims with their
     verdicts on each metric ``claims`` holds them for, one table per metric, the comparisons on those
-    metrics, and the gate's activity. Text
+    metrics, the menagerie-size section (when the runs vary ``selfplay.size``), and the gate's activity. Text
     from the run dirs (names, paths, errors) is escaped (``markdown_text``): it cannot start a line."""
     lines = [
         f"# Sweep summary: `{markdown_text(sweep_dir)}`",
@@ -837,7 +839,8 @@ def _size_section(runs: list[Run], gate: list[dict[str, Any]], reps: int, seed: 
             )
             for (a, b, p_final), (_, _, p_auc) in zip(final, auc, strict=True):
                 out.append(f"| {markdown_text(label)} | {a} → {b} | {p_final} | {p_auc} |")
-    activity = size_iqms(size_gate(runs, gate), SIZE_GATE, reps, seed)
+    counts = size_gate(runs, gate)
+    activity = size_iqms(counts, SIZE_GATE, reps, seed)
     if activity:
         out += [
             "",
@@ -852,7 +855,6 @@ def _size_section(runs: list[Run], gate: list[dict[str, Any]], reps: int, seed: 
             "| sampled age (env steps) |",
             "|---|---|---:|---:|---:|---:|---:|---:|",
         ]
-        counts = size_gate(runs, gate)
         for (label, group), by_size in activity.items():
             for size, got in by_size.items():
                 n = len(counts[label, group][size]["admits"])
