@@ -1,20 +1,31 @@
 # @package _global_
-# The paper's comparison at CPU scale (docs/results): map 45, ppo_fast, 5 seeds x 3 schemes, 140k env steps
+# The paper's comparison at CPU scale (docs/results): map 45, ppo_fast, 10 seeds x 3 schemes, 140k env steps
 # per run, self-play on the predators with the snapshot playing as teammates (the role pilot's choice,
 # docs/results/README.md). The budget is the role pilot's measured curve: the baseline's hits level off from
 # about 75k env steps and peak near 110k; max-reward's gate rejects its first candidate near 77k. Two runs at
-# a time, one core each (about 140 env steps/s per run on 2 cores): about 2.3 hours.
+# a time, one core each (about 140 env steps/s per run on 2 cores, ~1,000 s a run, plus the gate's
+# evaluation episodes in the self-play runs): about 4.5 hours, not yet measured at these settings.
 # python -m marl_sp.train -m experiment=cpu_repro   (or: make reproduce; run again after a kill to resume)
 defaults:
   - override /hydra/launcher: local
 env:
   map_size: 45
 total_env_steps: 140000
+# The paper's schedule: one candidate per 4,000 env steps (4 iterations of ppo_fast's 1,000), so that a
+# menagerie of 10 spans 40,000 env steps. The gate scores each candidate by 16 seeded evaluation episodes:
+# benchmarks/bench_gate_accuracy.py found the 100-episode window (50 iterations here) judging the last 50
+# iterations' trend rather than the candidate, and 16 episodes the most accurate per env step (README).
+selfplay:
+  gate_every: 4
+  reward:
+    _target_: marl_sp.selfplay.EvaluationReward
+    episodes: 16
+    worlds: 8
 checkpoint_every: 10
 progress: false
 torch_threads: 1
 hydra:
   sweeper:
     params:
-      seed: 0,1,2,3,4             # seeds first: a sweep cut short still has every scheme of its first seeds
+      seed: 0,1,2,3,4,5,6,7,8,9   # seeds first: a sweep cut short still has every scheme of its first seeds
       selfplay: none,naive,max_reward
