@@ -79,7 +79,7 @@ def test_each_role_is_its_own_class_chosen_by_target(make_cfg, tmp_path, role, c
         (["selfplay.role.name=restart"], r"selfplay\.role\.name='restart': Teammates is role 'teammates'"),
         (
             ["selfplay.reward=best"],
-            r"selfplay\.reward='best': must be one of \['batch', 'evaluation', 'smoothed'\]",
+            r"selfplay\.reward='best': must be one of \['batch', 'evaluation', 'smoothed', 'window'\]",
         ),
         (["selfplay.gate_every=0"], r"selfplay\.gate_every=0: must be an integer >= 1"),
         (["selfplay/reward=evaluation", "selfplay.reward.episodes=0"], r"selfplay\.reward\.episodes=0"),
