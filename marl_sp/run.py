@@ -197,11 +197,11 @@ def read_file(path: str | os.PathLike, limit: int, root: str | os.PathLike | Non
     path = Path(path)
     root = Path(root) if root is not None else path.parent
     try:
-        within = path.resolve().is_relative_to(root.resolve())
-    except (OSError, RuntimeError):  # a link loop
-        within = False
-    if not within:
-        raise RunDirError(f"{path} is a link out of {root}: a run dir's files are read only inside it")
+        inside(root, path)
+    except LinkLeavesRunDir:
+        raise RunDirError(
+            f"{path} is a link out of {root}: a run dir's files are read only inside it"
+        ) from None
     try:
         # O_NONBLOCK: opening a FIFO for reading would otherwise wait for a writer
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
