@@ -352,6 +352,10 @@ class GroupLearner:
         self.gae = GAE(gamma=algo.gamma, lmbda=algo.lmbda, value_network=None, differentiable=False)
         self.gae.set_keys(**keys)
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=algo.lr, fused=True)
+        # selfplay.equal_learning's limits (marl_sp.selfplay.equal_learning): learn only from a batch's first
+        # rows (fragments), or from at most so many transitions, the first in row order; None: no limit
+        self.learn_rows: int | None = None
+        self.max_transitions: int | None = None
         self.parameters = list(self.loss.parameters())
         # each part's parameters, as their indices in the optimizer's state
         position = {id(p): i for i, p in enumerate(self.parameters)}
@@ -394,11 +398,21 @@ class GroupLearner:
         target = batch.get((self.group, "value_target"))[valid]
         value = batch.get((self.group, "state_value"))[valid]
         explained = 1 - (target - value).var() / target.var().clamp_min(1e-8)
-        return {"explained_variance": float(explained), "value_target_mean": float(target.mean())}
+        return {
+            "explained_variance": float(explained),
+            "value_target_mean": float(target.mean()),
+            "transitions": float(target.numel()),
+        }
 
     def train_mask(self, batch: TensorDictBase) -> torch.Tensor:
-        """``[num_envs, T, n_agents]``: the transitions this group's current policy learns from."""
-        return current_policy_steps(batch.get(self.group))
+        """``[num_envs, T, n_agents]``: the transitions this group's current policy learns from (within
+        ``learn_rows`` and ``max_transitions``)."""
+        mask = current_policy_steps(batch.get(self.group))
+        if self.learn_rows is not None:
+            mask[self.learn_rows :] = False
+        if self.max_transitions is not None:
+            mask &= mask.flatten().cumsum(0).reshape(mask.shape) <= self.max_transitions
+        return mask
 
     def training_view(self, batch: TensorDictBase) -> TensorDictBase:
         """The rows SGD samples from: agent transitions, or env steps for a centralised critic.

@@ -36,7 +36,7 @@ from marl_sp.loggers import CSVLogger
 from marl_sp.models import ModelFactory
 from marl_sp.ppo import GroupLearner, PPOSettings, as_fragments
 from marl_sp.run import EXIT_STOPPED, LockLost, RunDir, write_text
-from marl_sp.selfplay.selfplay import collection_policy, make_selfplay
+from marl_sp.selfplay.selfplay import collection_policy, equal_learning, limit_learning, make_selfplay
 from marl_sp.updates import parallel_by_default, update_groups
 
 #: The exit code of a run whose settings were refused (a ``ValueError`` naming the key): 2, a usage error.
@@ -121,6 +121,13 @@ def _train(
     env_seed = cfg.seed + 7919 * start
     record_derived(cfg, algo, model)
     env = build(cfg.env, seed=env_seed)
+    worlds = equal_learning(cfg.selfplay, {g: len(a) for g, a in env.group_map.items()}, algo.num_envs)
+    if worlds > algo.num_envs:  # selfplay.equal_learning: more worlds than the baseline's
+        env.close()
+        with open_dict(cfg):
+            cfg.env.num_envs = worlds
+        env = build(cfg.env, seed=env_seed)
+    steps_per_world = algo.frames_per_batch // algo.num_envs
     train_groups = resolve_train_groups(cfg, env)
     learners = {g: GroupLearner(env, g, model, algo, device=cfg.device) for g in env.group_map}
     policies = {g: learner.policy for g, learner in learners.items()}
@@ -129,7 +136,7 @@ def _train(
         cfg.selfplay,
         env,
         policies,
-        num_envs=algo.num_envs,
+        num_envs=worlds,
         episode_length=cfg.env.get("max_cycles"),
         run_dir=run.path,
         seed=cfg.seed,
@@ -139,11 +146,16 @@ def _train(
         task=task,
     )
     check_selfplay(cfg, selfplay, train_groups)
+    if worlds > algo.num_envs:
+        limit_learning(
+            learners, selfplay, algo.frames_per_batch // algo.rollout_fragment, algo.frames_per_batch
+        )
     policy = collection_policy(policies, selfplay)
     stats = EpisodeStats.for_env(env, task)
     # the episodes behind each row's means: RLlib's metrics_smoothing_episodes
     recent = deque(maxlen=cfg.metrics_smoothing_episodes)
-    counters = {"iteration": 0, "env_steps": 0, "agent_steps": 0, "wall_s": 0.0}
+    # env_steps: the budget's (the baseline's worlds); extra_env_steps: selfplay.equal_learning's other worlds
+    counters = {"iteration": 0, "env_steps": 0, "agent_steps": 0, "extra_env_steps": 0, "wall_s": 0.0}
     restore_checkpoint(run, saved, counters, learners, selfplay, recent)
     # the iterations this run resumed at (its worlds reseeded there), for run.json and the report
     resumed_at = [*saved.get("resumed_at", []), saved["iteration"]] if saved else []
@@ -170,8 +182,8 @@ def _train(
         env,
         cfg.env,
         policy,
-        frames_per_batch=algo.frames_per_batch,
-        num_envs=algo.num_envs,
+        frames_per_batch=worlds * steps_per_world,
+        num_envs=worlds,
         num_workers=cfg.collector.num_workers,
         env_seed=env_seed,
         device=cfg.device,
@@ -216,6 +228,7 @@ def _train(
                 collector.update_policy_weights_()
                 counters["env_steps"] += algo.frames_per_batch
                 counters["agent_steps"] += algo.frames_per_batch * n_agents
+                counters["extra_env_steps"] += (worlds - algo.num_envs) * steps_per_world
                 counters["wall_s"] += t2 - t0
                 smoothed = mean_records(list(recent))
                 row = {
@@ -224,8 +237,8 @@ def _train(
                     **iteration_means(ended, smoothed),
                     **{f"{g}/{k}": v for g, group_stats in learned.items() for k, v in group_stats.items()},
                     **{f"{g}/{k}": v for g, sp_stats in played.items() for k, v in sp_stats.items()},
-                    "env_steps_per_s": algo.frames_per_batch / (t2 - t0),
-                    "agent_steps_per_s": algo.frames_per_batch * n_agents / (t2 - t0),
+                    "env_steps_per_s": worlds * steps_per_world / (t2 - t0),
+                    "agent_steps_per_s": worlds * steps_per_world * n_agents / (t2 - t0),
                     "episodes_this_iteration": len(ended),
                     "collect_s": t1 - t0,
                     "train_s": t2 - t1,

@@ -231,3 +231,39 @@ def test_a_draw_evicted_before_the_checkpoint_still_plays_after_resume(tmp_path)
     assert sp2.sampled.id == 0 and (sp2.sampled.params == drawn).all()
     assert (TensorDict.from_module(actor2.frozen_actor).data == drawn).all()
     assert torch.equal(actor2.frozen, state["frozen"])
+
+
+def test_equal_learning_worlds_give_the_current_policy_the_whole_groups_agent_steps():
+    # map 45 with ppo_fast: 8 worlds of 25 predators; teammates freeze 5 a world, opponents 2 worlds of 10
+    assert Teammates(frozen_share=0.2).equal_learning_worlds(8, 25) == 10  # 10 x 20 = 8 x 25
+    assert Opponents(frozen_share=0.25).equal_learning_worlds(8, 25) == 10  # 8 current worlds of 10
+    assert Teammates(frozen_share=0.3).equal_learning_worlds(4, 5) == 7  # 7 x 3 >= 4 x 5 > 6 x 3
+    assert Restart().equal_learning_worlds(8, 25) == 8  # nobody plays frozen
+
+
+@pytest.mark.parametrize("role", ["teammates", "opponents"])
+def test_equal_learning_gives_selfplay_the_baselines_transitions_and_sgd_steps(make_cfg, tmp_path, role):
+    import csv
+
+    # minibatches of 200: the baseline's 1,000 predator transitions an iteration take 5 SGD steps an epoch,
+    # the 800 (1 of 5 predators frozen) or 750 (1 of 4 worlds) that self-play leaves the current policy 4
+    common = [*TINY, "algo.minibatch_size=200", "total_env_steps=600"]
+    keys = ("predator/transitions", "predator/sgd_steps", "prey/transitions", "prey/sgd_steps", "env_steps")
+
+    def counts(name: str, *overrides: str) -> list[dict]:
+        train(make_cfg(*common, *overrides), tmp_path / name)
+        rows = list(csv.DictReader((tmp_path / name / "metrics.csv").open()))
+        return [{k: float(r[k]) for k in (*keys, "extra_env_steps")} for r in rows]
+
+    baseline = counts("none", "selfplay=none")
+    unequal = counts("unequal", "selfplay=naive", f"selfplay/role={role}")
+    equal = counts("equal", "selfplay=naive", f"selfplay/role={role}", "selfplay.equal_learning=true")
+    assert [r["predator/transitions"] for r in baseline] == [1000.0] * 3
+    assert [r["predator/transitions"] for r in unequal] == [800.0 if role == "teammates" else 750.0] * 3
+    assert all(
+        u["predator/sgd_steps"] < b["predator/sgd_steps"] for u, b in zip(unequal, baseline, strict=True)
+    )
+    assert [{k: r[k] for k in keys} for r in equal] == [{k: r[k] for k in keys} for r in baseline]
+    # one extra world of 50 steps an iteration, outside the budget's env steps
+    assert [r["extra_env_steps"] for r in equal] == [50.0, 100.0, 150.0]
+    assert [r["extra_env_steps"] for r in unequal] == [0.0] * 3

@@ -15,7 +15,12 @@ total_env_steps: 140000
 # menagerie of 10 spans 40,000 env steps. The gate scores each candidate by 16 seeded evaluation episodes:
 # benchmarks/bench_gate_accuracy.py found the 100-episode window (50 iterations here) judging the last 50
 # iterations' trend rather than the candidate, and 16 episodes the most accurate per env step (README).
+# Equal learning: with 5 of the 25 predators frozen, the current policy acts in 20 agents' worth of steps.
+# Two extra worlds (10 in all) give it the baseline's 25,000 transitions and SGD steps an iteration; the prey
+# learn from the first 8 worlds only. The extra worlds' 250 env steps an iteration are self-play's overhead
+# (extra_env_steps), like the gate's evaluation episodes.
 selfplay:
+  equal_learning: true
   gate_every: 4
   reward:
     _target_: marl_sp.selfplay.EvaluationReward

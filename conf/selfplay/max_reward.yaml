@@ -10,3 +10,4 @@ groups: [predator]
 size: 10
 reward_window: 1
 gate_every: 1               # iterations between the gate's decisions
+equal_learning: false       # true: extra worlds give the group the baseline's transitions and SGD steps

@@ -9,3 +9,4 @@ groups: [predator]
 size: 10
 reward_window: 1            # iterations of the candidate's own reward averaged for the gate
 gate_every: 1               # iterations between the gate's decisions
+equal_learning: false       # true: extra worlds give the group the baseline's transitions and SGD steps

@@ -53,6 +53,11 @@ class Role:
     def resume(self, actor: SelfPlayActor, snapshot: Snapshot) -> None:
         """Bring back the draw a checkpoint recorded (its frozen agents are restored by ``SelfPlay``)."""
 
+    def equal_learning_worlds(self, num_envs: int, n_agents: int) -> int:
+        """The fewest worlds in which the current policy acts for at least as many of the group's agents as
+        all of them in ``num_envs`` worlds without self-play (``selfplay.equal_learning``)."""
+        return num_envs
+
 
 @dataclass(kw_only=True)
 class FrozenRole(Role):
@@ -77,6 +82,16 @@ class FrozenRole(Role):
 
     def resume(self, actor: SelfPlayActor, snapshot: Snapshot) -> None:
         actor.load_snapshot(snapshot)
+
+    def equal_learning_worlds(self, num_envs: int, n_agents: int) -> int:
+        # how many agents a mask freezes does not depend on the draw
+        def current(worlds: int) -> int:
+            return int((~self.frozen_mask(worlds, n_agents, torch.Generator().manual_seed(0))).sum())
+
+        worlds = num_envs
+        while current(worlds) < num_envs * n_agents:
+            worlds += 1
+        return worlds
 
 
 @dataclass(kw_only=True)

@@ -215,6 +215,7 @@ class SelfPlaySettings:
     size: int | None = None  # the menagerie's capacity
     reward_window: int = 1  # iterations of the candidate's own reward averaged by selfplay/reward=batch
     gate_every: int = 1  # iterations between the gate's decisions
+    equal_learning: bool = False  # extra worlds give the group the baseline's transitions (equal_learning)
     reward: dict | str | None = None  # what the gate reads as the candidate's reward (rewards.py)
     gate: dict | None = None
     sampler: dict | None = None
@@ -233,6 +234,8 @@ class SelfPlaySettings:
         if not self.groups:
             return
         self.reward = reward_node(self.reward)  # a bad name fails here, naming the choices
+        if not isinstance(self.equal_learning, bool):
+            raise ValueError(f"selfplay.equal_learning={self.equal_learning!r}: must be true or false")
         for key in ("size", "reward_window", "gate_every"):
             value = getattr(self, key)
             if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
@@ -318,6 +321,40 @@ def make_selfplay(
             run_dir=run_dir,
         )
     return out
+
+
+def equal_learning(cfg, group_sizes: Mapping[str, int], num_envs: int) -> int:
+    """The worlds a batch is collected from under ``selfplay.equal_learning``: ``num_envs`` (the baseline's),
+    or more, so that every self-playing group's current policy acts in at least as many agent steps as the
+    whole group does in ``num_envs`` worlds (the role's frozen agents take the rest). The learners are then
+    limited to the baseline's transitions (``limit_learning``), so every group takes the baseline's SGD steps
+    on the baseline's number of transitions per iteration; the extra worlds' env steps are self-play's
+    overhead (``extra_env_steps``), like the gate's evaluation episodes."""
+    from omegaconf import OmegaConf
+
+    from marl_sp.config import build
+
+    node = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
+    settings = SelfPlaySettings.from_config(node)
+    if not settings.groups or not settings.equal_learning:
+        return num_envs
+    role = build(cfg.role)
+    return max(
+        role.equal_learning_worlds(num_envs, group_sizes[g]) for g in settings.groups if g in group_sizes
+    )
+
+
+def limit_learning(
+    learners: Mapping[str, Any], selfplay: Mapping[str, SelfPlay], rows: int, steps: int
+) -> None:
+    """Under ``selfplay.equal_learning``: a self-playing group learns from at most the baseline's
+    transitions (``steps`` env steps of all its agents), the other groups from the baseline's worlds alone
+    (the first ``rows`` rows of a batch)."""
+    for group, learner in learners.items():
+        if group in selfplay:
+            learner.max_transitions = steps * learner.n_agents
+        else:
+            learner.learn_rows = rows
 
 
 def collection_policy(
