@@ -585,7 +585,7 @@ class GroupLearner:
         """Raise ``FloatingPointError`` if an update left this group's parameters, or the logits they give
         on the batch's observations (and the values on its last ones), non-finite: before the next
         collection samples from them and before a checkpoint keeps them. Once per iteration; the forward
-        pass costs a few percent of the update's (measured in the README)."""
+        pass costs a few percent of the update's (measured: docs/training.md, "Non-finite numbers")."""
         bad = [
             f"{part} parameter {name}"
             for part, module in (("actor", self.actor), ("critic", self.critic))
