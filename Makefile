@@ -55,7 +55,7 @@ check-lock: install  ## confirm .venv holds exactly the lock's packages
 	diff <(grep -v '^#' $(LOCK)) <($(PIP) freeze --all --exclude-editable | sed -E 's/\+[A-Za-z0-9.]+$$//') \
 		&& echo "$(LOCK): the venv matches the lock"
 
-run: install  ## the main job: max-reward self-play on map 45, about 5-10 minutes on 2 cores
+run: install  ## the main job: max-reward self-play on map 45 (how long: docs/speed.md)
 	$(PY) -m marl_sp.train selfplay=max_reward
 
 test: install  ## the fast tests (slow ones: make test-slow; all: make test-all)
@@ -103,7 +103,7 @@ pilot: install  ## the role pilot: baseline and max-reward per role, one seed, i
 			hydra.run.dir=$(PILOT_DIR)/$$0 "$$@" > $(PILOT_DIR)/$$0.log 2>&1'
 	$(PY) -m marl_sp.report $(PILOT_DIR) --out $(PILOT_DIR)/report
 
-# The paper's own PPO settings at CPU scale (about 32 minutes on 2 cores); run again after a kill: it resumes.
+# The paper's own PPO settings at CPU scale (how long: docs/speed.md, "How long things take"); run again after a kill: it resumes.
 rllib: install  ## ppo_rllib on map 45 for 40k env steps, baseline (SELFPLAY=max_reward for self-play)
 	$(PY) -m marl_sp.train experiment=rllib_cpu selfplay=$(SELFPLAY) hydra.run.dir=$(RLLIB_DIR)/$(SELFPLAY)
 	$(PY) -m marl_sp.report $(RLLIB_DIR) --out $(RLLIB_DIR)/report
@@ -131,7 +131,7 @@ publish: install  ## ship $(REPRO_DIR)'s run logs into docs/results/runs, its cr
 report: install  ## rebuild every table, CSV and figure of docs/results from its shipped runs (docs/results/runs)
 	$(call rebuild,docs/results)
 
-# The menagerie-size study (conf/experiment/size_study.yaml: about 2.8 hours on 2 cores) and its report,
+# The menagerie-size study (conf/experiment/size_study.yaml; how long: docs/speed.md, "How long things take") and its report,
 # into $(SIZE_DIR); run again after a kill: it finishes the stopped jobs and skips the complete ones.
 size-study: install  ## max-reward at menagerie sizes 1, 3, 10, 30 x 5 seeds, into outputs/size_study (make publish-size: into docs/results/size)
 	$(PY) -m marl_sp.train -m experiment=size_study hydra.sweep.dir=$(SIZE_DIR)

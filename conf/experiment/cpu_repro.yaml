@@ -3,8 +3,7 @@
 # per run, self-play on the predators with the snapshot playing as teammates (the role pilot's choice,
 # docs/results/README.md). The budget is the role pilot's measured curve: the baseline's hits level off from
 # about 75k env steps and peak near 110k; max-reward's gate rejects its first candidate near 77k. Two runs at
-# a time, one core each (about 140 env steps/s per run on 2 cores, ~1,000 s a run, plus the gate's
-# evaluation episodes in the self-play runs): about 4.5 hours, not yet measured at these settings.
+# a time, one core each; how long that takes (estimated): docs/speed.md, "How long things take".
 # python -m marl_sp.train -m experiment=cpu_repro   (or: make reproduce; run again after a kill to resume)
 defaults:
   - override /hydra/launcher: local

@@ -1,3 +1,3 @@
 # @package _global_
-# The README's main job: the paper's map (45), ppo_fast, about five minutes on 2 cores.
+# The README's main job: the paper's map (45), ppo_fast (how long: docs/speed.md, "How long things take").
 total_env_steps: 60000

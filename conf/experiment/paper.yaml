@@ -1,7 +1,7 @@
 # @package _global_
 # The paper's experiment: map 45 (25 predators, 50 prey), Table 1 PPO with RLlib's semantics, the three
 # schemes, 10 seeds. python -m marl_sp.train -m experiment=paper [hydra/launcher=slurm]
-# One ppo_rllib iteration takes about 5 minutes on 2 CPU cores (make bench): this is a cluster job.
+# A cluster job: how long one run takes on 2 CPU cores is in docs/speed.md, "How long things take".
 defaults:
   - override /algo: ppo_rllib
 env:
