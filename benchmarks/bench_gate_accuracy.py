@@ -51,9 +51,9 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from marl_sp.config import build
+from marl_sp.building import build
 from marl_sp.envs.stats import EpisodeStats
-from marl_sp.envs.tasks import make_task
+from marl_sp.envs.tasks import HITS, make_task
 from marl_sp.evaluate import load_policies
 from marl_sp.run import RunDir, read_tensors
 
@@ -94,7 +94,7 @@ def play_segments(env, policies: dict, task, seed: int, episodes: int) -> tuple[
     env.set_seed(seed)
     with set_exploration_type(ExplorationType.RANDOM):
         rollout = env.rollout(EPISODE * math.ceil(episodes / WORLDS), policy, break_when_any_done=False)
-    hits = [r[f"{GROUP}/hits"] for r in stats.update(rollout)]
+    hits = [r[f"{GROUP}/{HITS}"] for r in stats.update(rollout)]
     reward = rollout.get(("next", GROUP, "reward")).squeeze(-1).double().mean(-1)  # [worlds, T] per agent
     per_segment = reward.reshape(WORLDS, -1, SEGMENTS, SEGMENT).sum(-1).reshape(-1, SEGMENTS)
     return np.array(hits[:episodes]), per_segment[:episodes].numpy()

@@ -24,7 +24,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from marl_sp.config import build
+from marl_sp.building import build
 from marl_sp.envs import make_env, make_parallel_env
 from marl_sp.ppo import GroupLearner
 from marl_sp.train import train

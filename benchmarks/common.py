@@ -10,7 +10,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 
 from marl_sp import CONF_DIR
-from marl_sp.config import build
+from marl_sp.building import build
 from marl_sp.envs import make_env, make_parallel_env
 from marl_sp.ppo import GroupLearner
 

@@ -13,7 +13,11 @@ from torchrl.data import Unbounded
 from torchrl.envs import Transform, TransformedEnv
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
-from marl_sp.selfplay.actor import WORLD_KEY
+from marl_sp.building import build
+
+#: The key a collector worker's worlds carry their index under (``WorldIndex``); absent when one process
+#: steps all the worlds, whose rows of a ``SelfPlayActor``'s frozen mask are then all of them, in order.
+WORLD_KEY = "world"
 
 
 class WorldIndex(Transform):
@@ -42,8 +46,6 @@ class WorldIndex(Transform):
 
 
 def _make_worker_env(env_cfg: dict, *, first_world: int, **kwargs):
-    from marl_sp.config import build
-
     return TransformedEnv(build(OmegaConf.create(env_cfg), **kwargs), WorldIndex(first_world))
 
 

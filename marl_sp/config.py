@@ -1,57 +1,34 @@
 """Start-up checks of a run's configuration: fail before any work, naming the key, the value and what is
-allowed; and the one way objects are built from a configuration (``build``).
+allowed.
 
 Every key has a type: the top-level keys' from ``RunSettings``, a group's from the signature of the
 class or function its ``_target_`` names (``PPOSettings``, ``MLP``, the roles, the gates, the samplers,
-``make_env`` and, for MAgent2 envs, the env's own keywords and their defaults); the self-play scheme's
+``make_env`` and the env's own checks, ``marl_sp.envs.check_env_config``); the self-play scheme's
 own keys' from ``SelfPlaySettings``. A key the target does not take is an error naming the choices. Ranges
 are checked by the classes themselves (their ``__post_init__``/``__init__``, with ``check_range``), which
 ``check_config`` builds for that before any env or network exists, and here for what no class owns (the
-budget against the batch, the env's keys). Floats must be finite everywhere. A stored configuration (a
+budget against the batch, the episode length). Floats must be finite everywhere. A stored configuration (a
 checkpoint's, on resume and in evaluate) is data: ``check_targets`` allows only the ``_target_``s named in
-``TARGETS``, so nothing else it names runs.
+``marl_sp.building.TARGETS``, so nothing else it names runs. Objects are built from a configuration by
+``marl_sp.building.build``.
 """
 
 from __future__ import annotations
 
-import inspect
 import math
-import types
-import typing
 import warnings
 from dataclasses import dataclass, fields
 from typing import Any
 
 import torch
+from hydra.utils import get_object
 from omegaconf import DictConfig, OmegaConf
 
-#: What a ``_target_`` may name: the classes conf/ and users configure, and the env factory, each as conf/
-#: spells it and defined in this project. A list, not a prefix: anything reachable under ``marl_sp.``
-#: (``marl_sp.run.io.FileIO``) would do, and a stored config is someone else's data. A new class that a
-#: config should build is added here.
-TARGETS = (
-    "marl_sp.envs.make_env",
-    "marl_sp.ppo.PPOSettings",
-    "marl_sp.models.MLP",
-    "marl_sp.models.CNN",
-    "marl_sp.loggers.WandbLogger",
-    "marl_sp.selfplay.FIFOGate",
-    "marl_sp.selfplay.MaxRewardGate",
-    "marl_sp.selfplay.RewardMarginGate",
-    "marl_sp.selfplay.UniformSampler",
-    "marl_sp.selfplay.LatestSampler",
-    "marl_sp.selfplay.LatestRatioSampler",
-    "marl_sp.selfplay.DeltaUniformSampler",
-    "marl_sp.selfplay.PFSPSampler",
-    "marl_sp.selfplay.Teammates",
-    "marl_sp.selfplay.Opponents",
-    "marl_sp.selfplay.Restart",
-    "marl_sp.selfplay.Role",  # the role of checkpoints from before roles were classes (upgrade_role_config)
-    "marl_sp.selfplay.BatchReward",
-    "marl_sp.selfplay.SmoothedReward",
-    "marl_sp.selfplay.WindowReward",
-    "marl_sp.selfplay.EvaluationReward",
-)
+from marl_sp.building import build, check_node, check_range, check_targets, check_value
+from marl_sp.envs import check_env_config, make_env
+from marl_sp.selfplay.roles import upgrade_role_config
+from marl_sp.selfplay.selfplay import SelfPlaySettings
+
 #: Hydra's instantiation keys besides ``_target_``; their contents are checked like any other.
 HYDRA_KEYS = ("_args_", "_partial_", "_convert_", "_recursive_")
 DEVICE_TYPES = ("cpu", "cuda")
@@ -140,50 +117,17 @@ def check_budget(total_env_steps: int, frames_per_batch: int) -> None:
 
 
 def check_env(env: DictConfig) -> None:
-    """The env group: ``make_env``'s keys, the backend and env name, the episode length; for a MAgent2 env
-    its own keywords, their types from the env's defaults, and the smallest map its agents fit on; for a
-    short-named MPE env its env class's keywords (any other is unknown), their types and the smallest
-    counts of agents."""
-    from marl_sp.envs import check_env_name, make_env
-    from marl_sp.envs.magent import MAGENT_ENVS, MIN_MAP_SIZE, magent_defaults
-    from marl_sp.envs.pettingzoo import MIN_COUNTS, PETTINGZOO_ENVS, make_pettingzoo_env, pettingzoo_env_class
-
+    """The env group: ``make_env``'s keys, the episode length, and the env's own checks (the backend and
+    env name, its keywords and their ranges: ``marl_sp.envs.check_env_config``)."""
     check_node(env, make_env, "env.")
-    backend = env.get("backend", "magent")
-    check_env_name(env.get("name"), backend)
+    check_env_config(env)
     if env.get("max_cycles") is not None:
         check_value("env.max_cycles", env.max_cycles, int)
         _at_least("env.max_cycles", env.max_cycles, 1)
-    if env.name not in MAGENT_ENVS:
-        if env.get("map_size") is not None:
-            raise ValueError(
-                f"env.map_size={env.map_size}: a MAgent2 key, and env {env.name!r} is no MAgent2 env "
-                "(experiment=smoke sets it: that preset is for MAgent2 envs; shorten another env's run "
-                "with total_env_steps)"
-            )
-        if env.name in PETTINGZOO_ENVS:  # its own keywords, their types and counts from its defaults
-            own = pettingzoo_env_class(env.name)
-            check_node(env, own, "env.", known=[make_env, make_pettingzoo_env])
-            for key, low in MIN_COUNTS.get(env.name, {}).items():
-                if env.get(key) is not None:
-                    _at_least(f"env.{key}", env[key], low)
-        return
-    if backend != "magent":
-        return  # the stock wrapper's keywords are MAgent2's: the env names any it does not take
-    defaults = magent_defaults(env.name)
-    for key, value in env.items():
-        default = defaults.get(key)
-        if default is not None:
-            check_value(f"env.{key}", value, type(default))
-    if env.get("map_size") is not None and env.name in MIN_MAP_SIZE:
-        smallest = MIN_MAP_SIZE[env.name]
-        _at_least("env.map_size", env.map_size, smallest, f"(the smallest map {env.name}'s agents fit on)")
 
 
 def check_selfplay_config(sp: DictConfig) -> None:
     """The self-play scheme: its own keys (``SelfPlaySettings``), and the gate, sampler and role it names."""
-    from marl_sp.selfplay.selfplay import SelfPlaySettings
-
     node = OmegaConf.to_container(sp, resolve=True)
     check_node(node, SelfPlaySettings, "selfplay.")
     settings = SelfPlaySettings.from_config(node)
@@ -197,156 +141,11 @@ def check_selfplay_config(sp: DictConfig) -> None:
     build(OmegaConf.create(settings.reward))
 
 
-# ---------------------------------------------------------------- types
-
-
-def check_node(node: Any, target: Any, prefix: str, known: list | None = None) -> None:
-    """Each key of a config node against the type its target takes for it (annotation, else default); a
-    key that neither the target nor the ``known`` callables (the target's callers) take is an error,
-    unless the target takes any keyword (``**kwargs``)."""
-    try:
-        hints = typing.get_type_hints(target)
-    except Exception:  # a target without resolvable annotations: its defaults still tell
-        hints = {}
-    try:
-        params = inspect.signature(target).parameters
-    except (TypeError, ValueError):
-        params = None  # a signature it cannot tell: any key may be the target's
-    takes_any = params is None or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
-    params = params or {}
-    choices = {k for f in (target, *(known or [])) for k in _keywords(f)}
-    for key, value in node.items():
-        if str(key).startswith("_"):
-            continue
-        if not takes_any and key not in choices:
-            raise ValueError(f"{prefix}{key}: unknown key; choices: {sorted(choices)}")
-        expected = hints.get(key)
-        if expected is None and key in params:
-            default = params[key].default
-            expected = None if default in (inspect.Parameter.empty, None) else type(default)
-        if expected is not None:
-            check_value(f"{prefix}{key}", value, expected)
-
-
-def _keywords(function: Any) -> list[str]:
-    try:
-        params = inspect.signature(function).parameters
-    except (TypeError, ValueError):
-        return []
-    return [k for k, p in params.items() if p.kind is not inspect.Parameter.VAR_KEYWORD]
-
-
-def check_value(key: str, value: Any, expected: Any) -> None:
-    if not _matches(value, expected):
-        raise ValueError(f"{key}={value!r}: must be {_describe(expected)}")
-
-
-def _matches(value: Any, expected: Any) -> bool:
-    if OmegaConf.is_config(value):
-        value = OmegaConf.to_container(value, resolve=True)
-    origin = typing.get_origin(expected)
-    if origin in (typing.Union, types.UnionType):
-        return any(_matches(value, t) for t in typing.get_args(expected))
-    if expected is type(None):
-        return value is None
-    if expected is bool:
-        return isinstance(value, bool)
-    if expected is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    if expected is float:
-        return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-    if expected is str:
-        return isinstance(value, str)
-    if origin in (list, tuple) or expected in (list, tuple):
-        (item,) = typing.get_args(expected)[:1] or (Any,)
-        return isinstance(value, list | tuple) and all(_matches(v, item) for v in value)
-    if origin is dict or expected is dict:
-        return isinstance(value, dict)
-    return True  # types this config language cannot hold are the target's to check
-
-
-def _describe(expected: Any) -> str:
-    origin = typing.get_origin(expected)
-    if origin in (typing.Union, types.UnionType):
-        return " or ".join(_describe(t) for t in typing.get_args(expected))
-    names = {bool: "true or false", int: "an integer", float: "a finite number", str: "a string"}
-    if expected in names:
-        return names[expected]
-    if expected is type(None):
-        return "null"
-    if origin in (list, tuple) or expected in (list, tuple):
-        args = typing.get_args(expected)
-        return f"a list of {_PLURAL.get(args[0], _describe(args[0]))}" if args else "a list"
-    if origin is dict or expected is dict:
-        return "a mapping"
-    return getattr(expected, "__name__", str(expected))
-
-
-_PLURAL = {bool: "booleans", int: "integers", float: "finite numbers", str: "strings"}
-
-
-def check_range(
-    key: str,
-    value: Any,
-    low: float | None = None,
-    high: float | None = None,
-    *,
-    low_open: bool = False,
-    high_open: bool = False,
-    note: str = "",
-) -> None:
-    """``value`` a finite number within the bounds (``None``: unbounded; ``*_open``: the bound excluded),
-    else an error naming the key, the value and the range, e.g. ``algo.lr=2.0: must lie in (0, 1]``."""
-    inside = (
-        isinstance(value, int | float)
-        and not isinstance(value, bool)
-        and math.isfinite(value)
-        and (low is None or value > low or (value == low and not low_open))
-        and (high is None or value < high or (value == high and not high_open))
-    )
-    if inside:
-        return
-    if low is not None and high is not None:
-        allowed = f"lie in {'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
-    elif low is not None:
-        allowed = f"be {'>' if low_open else '>='} {low}"
-    elif high is not None:
-        allowed = f"be {'<' if high_open else '<='} {high}"
-    else:
-        allowed = "be a finite number"
-    raise ValueError(f"{key}={value!r}: must {allowed}" + (f" {note}" if note else ""))
-
-
 def _at_least(key: str, value: Any, low: int, why: str = "") -> None:
     check_range(key, value, low, note=why)
 
 
-# ---------------------------------------------------------------- targets
-
-
-def check_targets(node: Any, path: str = "") -> None:
-    """Every ``_target_`` in ``node``, at any depth (``_args_`` and nested nodes included), is one of
-    ``TARGETS``; anything else is an error naming the key, the value and the allowed names."""
-    if OmegaConf.is_config(node):
-        node = OmegaConf.to_container(node, resolve=False)
-    if isinstance(node, dict):
-        target = node.get("_target_")
-        if target is not None and target not in TARGETS:  # by name: nothing is imported to decide
-            key = f"{path}._target_" if path else "_target_"
-            raise ValueError(
-                f"{key}={target!r}: only this project's classes and env factory listed in "
-                f"marl_sp.config.TARGETS may be built from a configuration: {list(TARGETS)}"
-            )
-        for key, value in node.items():
-            check_targets(value, f"{path}.{key}" if path else str(key))
-    elif isinstance(node, list):
-        for i, value in enumerate(node):
-            check_targets(value, f"{path}[{i}]")
-
-
 def _target(node: Any) -> Any:
-    from hydra.utils import get_object
-
     return get_object(node["_target_"])
 
 
@@ -372,8 +171,6 @@ def check_stored_config(config: Any) -> None:
     for group in GROUPS:
         check_value(group, config.get(group), dict | None)
     check_node({k: v for k, v in config.items() if k not in GROUPS}, RunSettings, "")
-    from marl_sp.selfplay.selfplay import SelfPlaySettings
-
     check_node(config.get("selfplay") or {}, SelfPlaySettings, "selfplay.")
     for dotted, expected in READ_KEYS.items():
         group, key = dotted.split(".")
@@ -441,8 +238,6 @@ def resumed_config(
     run only if it asks for the same run: every key but the ``RESUMABLE`` ones (which it sets) and the
     ``DERIVED`` ones as saved; otherwise an error names each key that differs, with both values.
     """
-    from marl_sp.selfplay.roles import upgrade_role_config
-
     check_stored(saved, source)
     selfplay = saved.get("selfplay") or {}
     if isinstance(selfplay.get("role"), dict):  # a checkpoint of a version before roles were classes
@@ -516,22 +311,3 @@ def resolve_train_groups(cfg: DictConfig, env) -> list[str]:
     if unknown:
         raise ValueError(f"train_groups {unknown} are not groups of env {cfg.env.name!r}; choices: {groups}")
     return wanted
-
-
-def build(node, **kwargs):
-    """``hydra.utils.instantiate`` of a config node whose targets ``check_targets`` allows, surfacing a
-    config group's own ``ValueError`` as it is.
-
-    Hydra wraps every error raised while building an object; a bad value is the user's to fix, so its
-    message (which names the value and the choices) should be what they see.
-    """
-    from hydra.errors import InstantiationException
-    from hydra.utils import instantiate
-
-    check_targets(node)
-    try:
-        return instantiate(node, _convert_="object", **kwargs)
-    except InstantiationException as err:
-        if isinstance(err.__cause__, ValueError):
-            raise err.__cause__ from None
-        raise

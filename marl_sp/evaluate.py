@@ -23,38 +23,14 @@ from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from marl_sp import evidence
-from marl_sp.config import build, check_stored, check_targets, check_uninterpolated
+from marl_sp.building import build, check_targets
+from marl_sp.config import check_stored, check_uninterpolated
 from marl_sp.envs import MAGENT_ENVS
-from marl_sp.envs.stats import EpisodeStats
 from marl_sp.envs.tasks import CrossPlay, Task, make_task
+from marl_sp.episodes import play
 from marl_sp.ppo import make_actor
-from marl_sp.run import (
-    RunDir,
-    csv_lines,
-    find_runs,
-    inside,
-    markdown_text,
-    output_root,
-    usable_runs,
-    write_text,
-)
-
-
-@torch.no_grad()
-def play(env, policies: dict, task: Task, episodes_per_world: int = 1) -> list[dict]:
-    """Episode records of ``policies`` (group -> module writing ``(group, "action")``) in ``env``.
-
-    Actions are sampled from the policies (``ExplorationType.RANDOM``), as in training. Each world
-    plays ``episodes_per_world`` whole episodes from a fresh reset.
-    """
-    missing = [g for g in env.group_map if g not in policies]
-    if missing:
-        raise ValueError(f"no policy for group(s) {missing}; groups: {list(env.group_map)}")
-    policy = TensorDictSequential(*[policies[g] for g in env.group_map])
-    stats = EpisodeStats.for_env(env, task)
-    with set_exploration_type(ExplorationType.RANDOM):
-        rollout = env.rollout(env.max_cycles * episodes_per_world, policy, break_when_any_done=False)
-    return stats.update(rollout)
+from marl_sp.run import RunDir, csv_lines, inside, markdown_text, output_root, write_text
+from marl_sp.runs import find_runs, usable_runs
 
 
 def load_policies(run_dir: str | Path, env, device: str = "cpu") -> dict:

@@ -24,7 +24,7 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from marl_sp.config import check_range
+from marl_sp.building import check_range
 from marl_sp.models import ModelFactory
 
 #: The two parts of a group's learner, each with its own parameters and loss terms.

@@ -1,6 +1,6 @@
 """Figures and a summary of a Hydra multirun sweep: ``python -m marl_sp.report <sweep dir> [--out DIR]``.
 
-Reads every run dir up to 3 levels below the sweep dir (``marl_sp.run.find_runs``: crashed, incomplete and
+Reads every run dir up to 3 levels below the sweep dir (``marl_sp.runs.find_runs``: crashed, incomplete and
 torn runs are named in a warning line and left out unless ``--include-incomplete``) and writes
 ``fig2.png`` (mean ± std over seeds per label, as the paper's Fig. 2), ``fig3.png`` (every trial per label,
 as Fig. 3), ``menagerie_size.png`` and a menagerie-size section in ``summary.md`` (when the sweep varies
@@ -30,20 +30,8 @@ from matplotlib.ticker import FuncFormatter
 
 from marl_sp import evidence
 from marl_sp.envs.tasks import REWARD, Metric, known_metrics, make_task
-from marl_sp.run import (
-    Run,
-    RunDir,
-    assign_labels,
-    csv_lines,
-    find_runs,
-    inside,
-    markdown_text,
-    output_root,
-    read_events,
-    selfplay_sizes,
-    usable_runs,
-    write_text,
-)
+from marl_sp.run import RunDir, csv_lines, inside, markdown_text, output_root, read_events, write_text
+from marl_sp.runs import Run, assign_labels, find_runs, selfplay_sizes, usable_runs
 
 STEPS_LABEL = "environment steps (all worlds)"
 ENDED = "episodes_this_iteration"  # episodes that ended in a row's iteration
@@ -60,7 +48,7 @@ def _get(cfg: dict[str, Any], dotted: str) -> Any:
 
 
 def load_runs(sweep_dir: str | Path, include_incomplete: bool = False) -> list[Run]:
-    """A sweep's runs (``marl_sp.run.find_runs``), labelled, ordered: baseline, naive, max_reward, others;
+    """A sweep's runs (``marl_sp.runs.find_runs``), labelled, ordered: baseline, naive, max_reward, others;
     then role, size, seed. Crashed, incomplete and torn runs are left out, each with a warning line,
     unless ``include_incomplete`` (crashed ones and runs without a row are always left out)."""
     runs = usable_runs(find_runs([sweep_dir], max_depth=MAX_DEPTH), include_incomplete)

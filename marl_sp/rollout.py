@@ -10,7 +10,7 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from marl_sp import CONF_DIR
-from marl_sp.config import build
+from marl_sp.building import build
 from marl_sp.envs.stats import EpisodeStats, mean_records
 from marl_sp.envs.tasks import Task, make_task
 

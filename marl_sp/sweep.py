@@ -28,7 +28,8 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 from torchrl.checkpoint import StopOnSignal
 
-from marl_sp.run import EXIT_STOPPED, find_runs, write_text
+from marl_sp.run import EXIT_STOPPED, write_text
+from marl_sp.runs import find_runs
 
 STOP_FILE = ".stop"
 

@@ -28,10 +28,11 @@ from torchrl.checkpoint import GlobalRNGState, StopOnSignal
 from tqdm import tqdm
 
 from marl_sp import CONF_DIR, sweep
+from marl_sp.building import build
 from marl_sp.collect import BatchCollector
-from marl_sp.config import build, check_config, check_selfplay, resolve_train_groups, resumed_config
+from marl_sp.config import check_config, check_selfplay, resolve_train_groups, resumed_config
 from marl_sp.envs.stats import EpisodeStats, mean_records
-from marl_sp.envs.tasks import Task, make_task
+from marl_sp.envs.tasks import EPISODES, Task, make_task
 from marl_sp.loggers import CSVLogger
 from marl_sp.models import ModelFactory
 from marl_sp.ppo import GroupLearner, PPOSettings, as_fragments
@@ -262,7 +263,7 @@ def iteration_means(ended: list[dict], smoothed: dict) -> dict[str, float]:
     """The unsmoothed means of the episodes that ended in this iteration, as ``<statistic>_iter`` (NaN
     where none ended), beside the smoothed ones."""
     means = mean_records(ended)
-    return {f"{k}_iter": means.get(k, math.nan) for k in smoothed if k != "episodes"}
+    return {f"{k}_iter": means.get(k, math.nan) for k in smoothed if k != EPISODES}
 
 
 def restore_checkpoint(run: RunDir, saved: dict | None, counters, learners, selfplay, recent) -> None:

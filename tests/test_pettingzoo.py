@@ -10,7 +10,7 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.modules import TanhNormal
 
-from marl_sp.config import build
+from marl_sp.building import build
 from marl_sp.envs import make_env
 from marl_sp.envs.stats import mean_records
 from marl_sp.envs.tasks import make_task

@@ -567,7 +567,7 @@ TABLES = ("summary.md", "summary.csv", "comparisons.csv", "gate.csv")
 def test_the_report_rebuilds_byte_for_byte_from_shipped_runs(tmp_path: Path) -> None:
     """``ship_runs`` keeps what the report reads (rows, gate events, status and config) and nothing else;
     the tables rebuilt from the shipped copy are the sweep's own, byte for byte."""
-    from marl_sp.run import ship_runs
+    from marl_sp.runs import ship_runs
 
     sweep = claims_sweep(tmp_path / "sweep", PAPER, seeds=5)
     for job in sweep.iterdir():

@@ -28,10 +28,10 @@ from marl_sp.run import (
     LockLost,
     RunDir,
     RunDirLocked,
-    find_runs,
     load_checkpoint,
     read_tensors,
 )
+from marl_sp.runs import find_runs
 from marl_sp.train import BudgetMet, RunStopped, train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -276,7 +276,7 @@ def test_a_stored_config_target_runs_nothing_on_resume_or_in_evaluate(make_cfg, 
 
 
 def test_targets_are_checked_at_any_depth(make_cfg, tmp_path):
-    from marl_sp.config import check_targets
+    from marl_sp.building import check_targets
 
     check_targets({"a": {"_target_": "marl_sp.models.MLP", "hidden": [8]}})
     nested = {"algo": {"_target_": "marl_sp.ppo.PPOSettings", "_args_": [{"_target_": "os.system"}]}}

@@ -8,7 +8,8 @@ import torch
 from conftest import TINY
 from tensordict.nn import TensorDictSequential
 
-from marl_sp.config import build, check_config, check_selfplay
+from marl_sp.building import build
+from marl_sp.config import check_config, check_selfplay
 from marl_sp.envs import make_env
 from marl_sp.models import MLP
 from marl_sp.ppo import GroupLearner, PPOSettings

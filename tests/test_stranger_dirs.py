@@ -151,7 +151,7 @@ def test_a_stored_target_reachable_under_marl_sp_builds_nothing(received, tmp_pa
     ],
 )
 def test_only_the_listed_targets_may_be_built(target):
-    from marl_sp.config import check_targets
+    from marl_sp.building import check_targets
 
     with pytest.raises(ValueError, match=rf"logger\._target_='{re.escape(target)}'.*TARGETS"):
         check_targets({"logger": {"_target_": target}})
@@ -160,7 +160,7 @@ def test_only_the_listed_targets_may_be_built(target):
 def test_the_targets_list_holds_the_conf_trees_and_only_the_projects_own():
     from hydra.utils import get_object
 
-    from marl_sp.config import TARGETS, check_targets
+    from marl_sp.building import TARGETS, check_targets
     from marl_sp.envs import make_env
 
     for yaml in Path(CONF_DIR).rglob("*.yaml"):

@@ -25,7 +25,8 @@ from conftest import TINY
 from omegaconf import OmegaConf
 
 from marl_sp.report import main as report_main
-from marl_sp.run import CheckpointError, RunDir, find_runs, markdown_text
+from marl_sp.run import CheckpointError, RunDir, markdown_text
+from marl_sp.runs import find_runs
 from marl_sp.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -99,7 +100,7 @@ def resume(make_cfg, run_dir: Path) -> None:
 
 FIND_RUNS = """
 import json, sys
-from marl_sp.run import find_runs
+from marl_sp.runs import find_runs
 print(json.dumps({r.path.name: [r.status, r.detail] for r in find_runs([sys.argv[1]])}))
 """
 

@@ -6,14 +6,16 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import torch
 from torchrl.envs import EnvBase
 
-from marl_sp.envs.magent import MAGENT_ENVS, MAgentEnv
+from marl_sp.envs.magent import MAGENT_ENVS, MAgentEnv, check_magent_config
 from marl_sp.envs.pettingzoo import (
     PETTINGZOO_ENVS,
+    check_pettingzoo_config,
     check_pettingzoo_name,
     make_parallel_env,
     make_pettingzoo_env,
@@ -26,6 +28,7 @@ __all__ = [
     "MAGENT_ENVS",
     "PETTINGZOO_ENVS",
     "MAgentEnv",
+    "check_env_config",
     "check_env_name",
     "make_env",
     "make_parallel_env",
@@ -43,6 +46,19 @@ def check_env_name(name: str, backend: str) -> None:
             f"env.name={name!r}: must be one of {sorted(MAGENT_ENVS)} for env.backend=magent "
             f"(other PettingZoo envs, e.g. {sorted(PETTINGZOO_ENVS)}, use env.backend=pettingzoo)"
         )
+
+
+def check_env_config(env: Mapping[str, Any]) -> None:
+    """The env group's own checks, before any env is made (``marl_sp.config.check_env`` calls them after
+    ``make_env``'s keys): the backend and env name, then the env's keywords, a MAgent2 env's on the native
+    backend (``check_magent_config``; the stock wrapper's keywords are MAgent2's too, and the env names any
+    it does not take), any other's as PettingZoo's (``check_pettingzoo_config``)."""
+    backend = env.get("backend", "magent")
+    check_env_name(env.get("name"), backend)
+    if env["name"] not in MAGENT_ENVS:
+        check_pettingzoo_config(env, known=[make_env])
+    elif backend == "magent":
+        check_magent_config(env)
 
 
 def make_env(

@@ -17,6 +17,7 @@ from __future__ import annotations
 import ctypes
 import importlib
 import inspect
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -27,6 +28,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl._utils import seed_generator
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+
+from marl_sp.building import check_range, check_value
 
 #: Every MAgent2 environment, by the name users give it, with its PettingZoo module.
 MAGENT_ENVS: dict[str, str] = {
@@ -82,6 +85,22 @@ def magent_defaults(name: str) -> dict[str, Any]:
             if p.default is not inspect.Parameter.empty:
                 defaults[key] = p.default
     return {k: v for k, v in defaults.items() if k in magent_kwargs(name)}
+
+
+def check_magent_config(env: Mapping[str, Any]) -> None:
+    """A MAgent2 env's keywords on the native backend: each of the type of its default, and ``map_size`` at
+    least the smallest map the env's agents fit on."""
+    name = env["name"]
+    defaults = magent_defaults(name)
+    for key, value in env.items():
+        default = defaults.get(key)
+        if default is not None:
+            check_value(f"env.{key}", value, type(default))
+    if env.get("map_size") is not None and name in MIN_MAP_SIZE:
+        smallest = MIN_MAP_SIZE[name]
+        check_range(
+            "env.map_size", env["map_size"], smallest, note=f"(the smallest map {name}'s agents fit on)"
+        )
 
 
 def make_magent_parallel_env(name: str, **env_kwargs: Any):

@@ -9,6 +9,7 @@ import pkgutil
 import re
 import site
 import warnings
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +17,7 @@ import torch
 from torchrl.envs import EnvBase, SerialEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
+from marl_sp.building import check_node, check_range
 from marl_sp.envs.magent import IMMORTAL_ENVS, MAGENT_ENVS, make_magent_parallel_env
 
 #: Non-MAgent PettingZoo envs known by a short name: package and module stem (module paths work too).
@@ -113,6 +115,25 @@ def check_pettingzoo_name(name: str) -> None:
             f"env.name={name!r}: must be one of {sorted(MAGENT_ENVS) + sorted(PETTINGZOO_ENVS)} "
             "or a PettingZoo module path such as 'pettingzoo.butterfly.pistonball_v6'"
         )
+
+
+def check_pettingzoo_config(env: Mapping[str, Any], known: list[Callable]) -> None:
+    """A PettingZoo env's keywords that are not MAgent2's: no ``map_size``; for a short-named env, only
+    its env class's keywords (and those of ``known``, its callers), of their defaults' types, and counts
+    of agents no smaller than ``MIN_COUNTS``'."""
+    name = env["name"]
+    if env.get("map_size") is not None:
+        raise ValueError(
+            f"env.map_size={env['map_size']}: a MAgent2 key, and env {name!r} is no MAgent2 env "
+            "(experiment=smoke sets it: that preset is for MAgent2 envs; shorten another env's run "
+            "with total_env_steps)"
+        )
+    if name not in PETTINGZOO_ENVS:
+        return  # a module path: the env names any keyword it does not take
+    check_node(env, pettingzoo_env_class(name), "env.", known=[*known, make_pettingzoo_env])
+    for key, low in MIN_COUNTS.get(name, {}).items():
+        if env.get(key) is not None:
+            check_range(f"env.{key}", env[key], low)
 
 
 class PettingZooBatch(SerialEnv):

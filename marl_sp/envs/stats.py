@@ -12,7 +12,15 @@ import math
 import torch
 from tensordict import TensorDictBase
 
-from marl_sp.envs.tasks import Task
+from marl_sp.envs.tasks import (
+    EPISODE_REWARD,
+    EPISODES,
+    FROZEN_REWARD_PER_AGENT,
+    REWARD,
+    REWARD_PER_AGENT,
+    TEAM_RETURN,
+    Task,
+)
 
 
 class EpisodeStats:
@@ -109,10 +117,10 @@ class EpisodeStats:
             acted = self._acted[g][w].clamp(min=1.0)  # an agent never in play counts as the current's
             frozen_share = self._frozen_steps[g][w] / acted
             frozen_return = self._frozen_returns[g][w].clone()
-            record[f"{g}/reward_per_agent"] = _per_agent(returns[w] - frozen_return, 1.0 - frozen_share)
+            record[f"{g}/{REWARD_PER_AGENT}"] = _per_agent(returns[w] - frozen_return, 1.0 - frozen_share)
             if g in self.selfplay_groups:
-                record[f"{g}/frozen_reward_per_agent"] = _per_agent(frozen_return, frozen_share)
-            record[f"{g}/team_return"] = team
+                record[f"{g}/{FROZEN_REWARD_PER_AGENT}"] = _per_agent(frozen_return, frozen_share)
+            record[f"{g}/{TEAM_RETURN}"] = team
             # each side's part of the team, for the task's statistics of the current policy's agents alone
             sides[g] = {
                 "frozen_return": float(frozen_return.sum()),
@@ -122,7 +130,7 @@ class EpisodeStats:
             total += team
             for sums in (returns, self._frozen_returns[g], self._acted[g], self._frozen_steps[g]):
                 sums[w] = 0.0
-        record["episode_reward"] = total
+        record[EPISODE_REWARD] = total
         sums = {name: float(s[w]) for name, s in self._sums.items()}
         for s in self._sums.values():
             s[w] = 0.0
@@ -151,6 +159,6 @@ def mean_records(records: list[dict[str, float]]) -> dict[str, float]:
     for k in keys:
         values = [r[k] for r in records if k in r and not math.isnan(r[k])]
         means[k] = sum(values) / len(values) if values else math.nan
-    means["episode_reward_mean"] = means.pop("episode_reward")
-    means["episodes"] = float(len(records))
+    means[REWARD] = means.pop(EPISODE_REWARD)
+    means[EPISODES] = float(len(records))
     return means

@@ -19,7 +19,25 @@ from torch import nn
 
 from marl_sp.scripted import UniformRandomPolicy
 
+#: The keys of an episode record (``marl_sp.envs.stats.EpisodeStats``), each group's under
+#: ``<group>/<key>``: the return per agent of the current policy's agents and of a frozen snapshot's, and the
+#: team's summed return; then the summed return of all agents, and its mean over episodes (RLlib's
+#: ``episode_reward_mean``, the paper's metric) with the number of episodes (``mean_records``).
+REWARD_PER_AGENT = "reward_per_agent"
+FROZEN_REWARD_PER_AGENT = "frozen_reward_per_agent"
+TEAM_RETURN = "team_return"
+EPISODE_REWARD = "episode_reward"
 REWARD = "episode_reward_mean"
+EPISODES = "episodes"
+#: Adversarial Pursuit's statistics of its predators (``AdversarialPursuit.episode_stats``), also under
+#: ``<group>/<key>``.
+ATTACKS = "attacks"
+HITS = "hits"
+HIT_RATE = "hit_rate"
+HITS_PER_AGENT = "hits_per_agent"
+CURRENT_HIT_RATE = "current_hit_rate"
+FROZEN_HITS_PER_AGENT = "frozen_hits_per_agent"
+FROZEN_HIT_RATE = "frozen_hit_rate"
 _REWARD_TITLE = "Mean episode reward (sum over all agents, RLlib's episode_reward_mean)"
 
 
@@ -101,7 +119,7 @@ class Task:
         return CrossPlay(
             groups=(first, second),
             sides=(first, second),
-            scores=(("team_return", f"{first}/team_return", f"{first}'s team return per episode"),),
+            scores=((TEAM_RETURN, f"{first}/{TEAM_RETURN}", f"{first}'s team return per episode"),),
             references={g: {"random": UniformRandomPolicy.for_env(env, g)} for g in groups},
         )
 
@@ -141,17 +159,17 @@ class AdversarialPursuit(Task):
         return (
             Metric(reward.key, reward.short, reward.ylabel, -700.0, reward.title, reward.fmt, counts=attacks),
             Metric(
-                f"{g}/hits_per_agent",
+                f"{g}/{HITS_PER_AGENT}",
                 "hits-per-agent",
                 "hits per episode per predator of the current policy",
                 40.0,  # 1,000 hits of 25 predators
-                f"Hits per predator of the current policy ({g}/hits_per_agent)",
+                f"Hits per predator of the current policy ({g}/{HITS_PER_AGENT})",
                 verdicts=True,
                 counts="the hits of the current policy's predators per episode, per predator it fielded "
                 "(a frozen snapshot's agents left out)",
             ),
             Metric(
-                f"{g}/hits",
+                f"{g}/{HITS}",
                 "hits",
                 "hits per episode (count)",
                 1000.0,
@@ -159,19 +177,19 @@ class AdversarialPursuit(Task):
                 counts="the whole team's hits per episode, a frozen snapshot's agents included",
             ),
             Metric(
-                f"{g}/current_hit_rate",
+                f"{g}/{CURRENT_HIT_RATE}",
                 "current-hit-rate",
                 "hits per attack of the current policy (fraction)",
                 0.5,
             ),
-            Metric(f"{g}/hit_rate", "hit-rate", "hits per attack of the team (fraction)", 0.5, fmt=".2f"),
-            Metric(f"{g}/frozen_hits_per_agent", "frozen-hits", "hits per episode per snapshot predator"),
-            Metric(f"{g}/team_return", "team-return", "predator team return per episode", 0.0),
+            Metric(f"{g}/{HIT_RATE}", "hit-rate", "hits per attack of the team (fraction)", 0.5, fmt=".2f"),
+            Metric(f"{g}/{FROZEN_HITS_PER_AGENT}", "frozen-hits", "hits per episode per snapshot predator"),
+            Metric(f"{g}/{TEAM_RETURN}", "team-return", "predator team return per episode", 0.0),
             Metric(
-                "prey/reward_per_agent",
+                f"prey/{REWARD_PER_AGENT}",
                 "prey-reward",
                 "prey return per agent per episode",
-                title="Prey return per agent (prey/reward_per_agent)",
+                title=f"Prey return per agent (prey/{REWARD_PER_AGENT})",
                 counts="each prey's episode return: −1 a hit taken",
             ),
         )
@@ -194,7 +212,7 @@ class AdversarialPursuit(Task):
         self, record: dict[str, float], sums: dict[str, float], sides: dict[str, dict[str, float]]
     ) -> dict[str, float]:
         g, attacks = self.GROUP, sums["attacks"]
-        hits = float(round(record[f"{g}/team_return"] - self.tag_penalty * attacks))
+        hits = float(round(record[f"{g}/{TEAM_RETURN}"] - self.tag_penalty * attacks))
         side = sides.get(g, {})
         frozen_attacks = sums.get("frozen_attacks", 0.0)
         frozen_hits = float(round(side.get("frozen_return", 0.0) - self.tag_penalty * frozen_attacks))
@@ -202,16 +220,16 @@ class AdversarialPursuit(Task):
         current_agents = side.get("agents", 1.0) - frozen_agents
         current_hits, current_attacks = hits - frozen_hits, attacks - frozen_attacks
         stats = {
-            f"{g}/attacks": attacks,
-            f"{g}/hits": hits,
-            f"{g}/hit_rate": hits / attacks if attacks else 0.0,
-            f"{g}/hits_per_agent": current_hits / current_agents if current_agents > 1e-9 else math.nan,
-            f"{g}/current_hit_rate": current_hits / current_attacks if current_attacks else 0.0,
+            f"{g}/{ATTACKS}": attacks,
+            f"{g}/{HITS}": hits,
+            f"{g}/{HIT_RATE}": hits / attacks if attacks else 0.0,
+            f"{g}/{HITS_PER_AGENT}": current_hits / current_agents if current_agents > 1e-9 else math.nan,
+            f"{g}/{CURRENT_HIT_RATE}": current_hits / current_attacks if current_attacks else 0.0,
         }
         if "frozen_attacks" in sums:
             played = frozen_agents > 1e-9
-            stats[f"{g}/frozen_hits_per_agent"] = frozen_hits / frozen_agents if played else math.nan
-            stats[f"{g}/frozen_hit_rate"] = frozen_hits / frozen_attacks if frozen_attacks else math.nan
+            stats[f"{g}/{FROZEN_HITS_PER_AGENT}"] = frozen_hits / frozen_agents if played else math.nan
+            stats[f"{g}/{FROZEN_HIT_RATE}"] = frozen_hits / frozen_attacks if frozen_attacks else math.nan
         return stats
 
     def crossplay(self, env) -> CrossPlay:
@@ -220,9 +238,9 @@ class AdversarialPursuit(Task):
             groups=(g, "prey"),
             sides=("predators", "prey"),
             scores=(
-                ("hits", f"{g}/hits", "Hits per episode"),
-                ("team_return", f"{g}/team_return", "Predators' team return per episode"),
-                ("hit_rate", f"{g}/hit_rate", "Hits per attack"),
+                (HITS, f"{g}/{HITS}", "Hits per episode"),
+                (TEAM_RETURN, f"{g}/{TEAM_RETURN}", "Predators' team return per episode"),
+                (HIT_RATE, f"{g}/{HIT_RATE}", "Hits per attack"),
             ),
             references={
                 g: {

@@ -9,12 +9,9 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from marl_sp.collect import WORLD_KEY
 from marl_sp.ppo import GroupPolicy
 from marl_sp.selfplay.menagerie import Snapshot
-
-#: The key a collector worker's worlds carry their index under (``marl_sp.collect.WorldIndex``); absent
-#: when one process steps all the worlds, whose rows of the frozen mask are then all of them, in order.
-WORLD_KEY = "world"
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,9 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
+from marl_sp.envs.tasks import REWARD_PER_AGENT
+from marl_sp.episodes import play
+
 #: ``selfplay.reward`` by name, the class each choice builds.
 REWARDS = {
     "batch": "marl_sp.selfplay.BatchReward",
@@ -176,8 +179,6 @@ class EvaluationReward(GateReward):
 
     @torch.no_grad()
     def score(self, candidate: nn.Module, seed: int | None = None) -> float:
-        from marl_sp.evaluate import play
-
         context = self.context
         if self.env is None:
             self.env = context.make_env(self.worlds)
@@ -187,7 +188,7 @@ class EvaluationReward(GateReward):
             torch.manual_seed(seed)
             self.env.set_seed(seed)
             records = play(self.env, policies, context.task, math.ceil(self.episodes / self.worlds))
-        values = [r[f"{context.group}/reward_per_agent"] for r in records[: self.episodes]]
+        values = [r[f"{context.group}/{REWARD_PER_AGENT}"] for r in records[: self.episodes]]
         return sum(values) / len(values) if values else math.nan
 
 

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from marl_sp.config import check_range
+from marl_sp.building import check_range
 from marl_sp.selfplay.menagerie import Snapshot
 
 if TYPE_CHECKING:

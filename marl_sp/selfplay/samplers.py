@@ -10,7 +10,7 @@ import math
 
 import torch
 
-from marl_sp.config import check_range
+from marl_sp.building import check_range
 from marl_sp.selfplay.menagerie import Menagerie, Snapshot
 
 Choice = Snapshot | None  # None: the current policy

@@ -26,9 +26,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 
+from marl_sp.building import build
+from marl_sp.envs.tasks import REWARD_PER_AGENT
 from marl_sp.ppo import GroupPolicy, current_policy_steps
 from marl_sp.run import RunDir, append_jsonl
 from marl_sp.selfplay.actor import SelfPlayActor
@@ -95,7 +98,7 @@ class SelfPlay:
         it fared. ``episodes``: the episode records (``EpisodeStats``) that ended in ``batch``."""
         reward = self.own_reward(batch)
         self.rewards.append(reward)
-        key = f"{self.group}/reward_per_agent"
+        key = f"{self.group}/{REWARD_PER_AGENT}"
         self.reward.observe(reward, [e[key] for e in episodes if key in e])
         if self.sampled is not None:
             self.sampler.observe(self.sampled, reward)
@@ -268,10 +271,6 @@ def make_selfplay(
     ``make_eval_env`` (worlds -> an env) and ``task`` are what ``selfplay/reward=smoothed`` and
     ``=evaluation`` read.
     """
-    from omegaconf import OmegaConf
-
-    from marl_sp.config import build
-
     node = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
     settings = SelfPlaySettings.from_config(node)
     if not settings.groups:
