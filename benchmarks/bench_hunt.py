@@ -22,7 +22,7 @@ from pathlib import Path
 
 from common import config  # benchmarks/common.py
 
-from marl_sp.envs.tasks import HITS
+from marl_sp.envs.tasks import ENDED, HITS
 from marl_sp.train import BudgetMet, train
 
 #: The knobs of ppo_fast compared in docs/speed.md, each as the overrides that change it.
@@ -41,7 +41,7 @@ def hunt_curve(rows: list[dict], group: str = "predator", window: int = 4) -> li
     curve = []
     for i, row in enumerate(rows):
         recent = rows[max(0, i - window + 1) : i + 1]
-        weights = [float(r.get("episodes_this_iteration") or 0) for r in recent]
+        weights = [float(r.get(ENDED) or 0) for r in recent]
         values = [r.get(f"{group}/{HITS}_iter") or "" for r in recent]
         pairs = [
             (float(v), w) for v, w in zip(values, weights, strict=True) if v not in ("", "nan") and w > 0

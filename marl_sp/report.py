@@ -29,12 +29,11 @@ from matplotlib.figure import Figure  # a bare Figure renders with Agg and leave
 from matplotlib.ticker import FuncFormatter
 
 from marl_sp import evidence
-from marl_sp.envs.tasks import REWARD, Metric, known_metrics, make_task
+from marl_sp.envs.tasks import ENDED, REWARD, Metric, known_metrics, make_task
 from marl_sp.run import RunDir, csv_lines, inside, markdown_text, output_root, read_events, write_text
 from marl_sp.runs import Run, assign_labels, find_runs, selfplay_sizes, usable_runs
 
 STEPS_LABEL = "environment steps (all worlds)"
-ENDED = "episodes_this_iteration"  # episodes that ended in a row's iteration
 MAX_DEPTH = 3
 
 

@@ -32,7 +32,7 @@ from marl_sp.building import build
 from marl_sp.collect import BatchCollector
 from marl_sp.config import check_config, check_selfplay, resolve_train_groups, resumed_config
 from marl_sp.envs.stats import EpisodeStats, mean_records
-from marl_sp.envs.tasks import EPISODES, Task, make_task
+from marl_sp.envs.tasks import ENDED, EPISODES, Task, make_task
 from marl_sp.loggers import CSVLogger
 from marl_sp.models import ModelFactory
 from marl_sp.ppo import GroupLearner, PPOSettings, as_fragments
@@ -227,7 +227,7 @@ def _train(
                     **{f"{g}/{k}": v for g, sp_stats in played.items() for k, v in sp_stats.items()},
                     "env_steps_per_s": algo.frames_per_batch / (t2 - t0),
                     "agent_steps_per_s": algo.frames_per_batch * n_agents / (t2 - t0),
-                    "episodes_this_iteration": len(ended),
+                    ENDED: len(ended),
                     "collect_s": t1 - t0,
                     "train_s": t2 - t1,
                 }

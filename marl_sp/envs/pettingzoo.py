@@ -120,7 +120,7 @@ def check_pettingzoo_name(name: str) -> None:
 def check_pettingzoo_config(env: Mapping[str, Any], known: list[Callable]) -> None:
     """A PettingZoo env's keywords that are not MAgent2's: no ``map_size``; for a short-named env, only
     its env class's keywords (and those of ``known``, its callers), of their defaults' types, and counts
-    of agents no smaller than ``MIN_COUNTS``'."""
+    of agents no smaller than ``MIN_COUNTS``."""
     name = env["name"]
     if env.get("map_size") is not None:
         raise ValueError(

@@ -29,6 +29,8 @@ TEAM_RETURN = "team_return"
 EPISODE_REWARD = "episode_reward"
 REWARD = "episode_reward_mean"
 EPISODES = "episodes"
+#: The metrics.csv column of the number of episodes that ended in a row's iteration (``train.py``).
+ENDED = "episodes_this_iteration"
 #: Adversarial Pursuit's statistics of its predators (``AdversarialPursuit.episode_stats``), also under
 #: ``<group>/<key>``.
 ATTACKS = "attacks"
