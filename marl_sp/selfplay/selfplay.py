@@ -26,9 +26,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 
+from marl_sp.building import build
+from marl_sp.envs.tasks import REWARD_PER_AGENT
 from marl_sp.ppo import GroupPolicy, current_policy_steps
 from marl_sp.run import RunDir, append_jsonl
 from marl_sp.selfplay.actor import SelfPlayActor
@@ -95,7 +98,7 @@ class SelfPlay:
         it fared. ``episodes``: the episode records (``EpisodeStats``) that ended in ``batch``."""
         reward = self.own_reward(batch)
         self.rewards.append(reward)
-        key = f"{self.group}/reward_per_agent"
+        key = f"{self.group}/{REWARD_PER_AGENT}"
         self.reward.observe(reward, [e[key] for e in episodes if key in e])
         if self.sampled is not None:
             self.sampler.observe(self.sampled, reward)
@@ -271,10 +274,6 @@ def make_selfplay(
     ``make_eval_env`` (worlds -> an env) and ``task`` are what ``selfplay/reward=smoothed`` and
     ``=evaluation`` read.
     """
-    from omegaconf import OmegaConf
-
-    from marl_sp.config import build
-
     node = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
     settings = SelfPlaySettings.from_config(node)
     if not settings.groups:
@@ -330,10 +329,6 @@ def equal_learning(cfg, group_sizes: Mapping[str, int], num_envs: int) -> int:
     limited to the baseline's transitions (``limit_learning``), so every group takes the baseline's SGD steps
     on the baseline's number of transitions per iteration; the extra worlds' env steps are self-play's
     overhead (``extra_env_steps``), like the gate's evaluation episodes."""
-    from omegaconf import OmegaConf
-
-    from marl_sp.config import build
-
     node = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
     settings = SelfPlaySettings.from_config(node)
     if not settings.groups or not settings.equal_learning:
