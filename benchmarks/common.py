@@ -5,20 +5,18 @@ from __future__ import annotations
 
 import time
 
-from hydra import compose, initialize_config_dir
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 
-from marl_sp import CONF_DIR
 from marl_sp.config import build
 from marl_sp.envs import make_env, make_parallel_env
 from marl_sp.ppo import GroupLearner
+from marl_sp.schemas import compose
 
 
 def config(*overrides: str):
     """The project's Hydra config with ``overrides``, as ``python -m marl_sp.train`` composes it."""
-    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
-        return compose(config_name="config", overrides=list(overrides))
+    return compose("config", list(overrides))
 
 
 def pursuit_learners(algo_name: str, device: str, frames: int | None = None):

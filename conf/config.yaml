@@ -1,5 +1,6 @@
 # python -m marl_sp.train [overrides]  — every group below is chosen by name, e.g. algo=ppo_rllib model=cnn
 defaults:
+  - config_schema               # the keys' types (marl_sp.schemas): Hydra refuses a wrong one
   - _self_
   - algo: ppo_fast
   - env: adversarial_pursuit   # after algo: an env config may choose its own algo preset

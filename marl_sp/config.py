@@ -1,15 +1,15 @@
 """Start-up checks of a run's configuration: fail before any work, naming the key, the value and what is
 allowed; and the one way objects are built from a configuration (``build``).
 
-Every key has a type: the top-level keys' from ``RunSettings``, a group's from the signature of the
-class or function its ``_target_`` names (``PPOSettings``, ``MLP``, the roles, the gates, the samplers,
-``make_env`` and, for MAgent2 envs, the env's own keywords and their defaults); the self-play scheme's
-own keys' from ``SelfPlaySettings``. A key the target does not take is an error naming the choices. Ranges
-are checked by the classes themselves (their ``__post_init__``/``__init__``, with ``check_range``), which
-``check_config`` builds for that before any env or network exists, and here for what no class owns (the
-budget against the batch, the env's keys). Floats must be finite everywhere. A stored configuration (a
-checkpoint's, on resume and in evaluate) is data: ``check_targets`` allows only the ``_target_``s named in
-``TARGETS``, so nothing else it names runs.
+Types and unknown keys are the schemas' (``marl_sp.schemas``, Hydra's structured configs made from
+``RunSettings``, ``SelfPlaySettings`` and the classes the groups' ``_target_``s name): Hydra refuses them
+as it composes, and ``check_schemas`` applies the same schemas to keys added with ``+`` and to a stored
+configuration. What is left here: the env group's keys (they pass through to the env: ``make_env``'s and
+the env's own keywords, their types from the env's defaults), ranges (checked by the classes themselves,
+their ``__post_init__``/``__init__`` with ``check_range``, which ``check_config`` builds for that before any
+env or network exists) and the checks across keys (the budget against the batch, the map against the env).
+Floats must be finite everywhere. A stored configuration (a checkpoint's, on resume and in evaluate) is
+data: ``check_targets`` allows only the ``_target_``s named in ``TARGETS``, so nothing else it names runs.
 """
 
 from __future__ import annotations
@@ -100,21 +100,20 @@ class RunSettings:
             raise ValueError(f"parallel_updates={self.parallel_updates!r}: choices are auto, true, false")
         if self.parallel_updates is True and torch.device(self.device).type == "cuda":
             raise ValueError("parallel_updates=true forks processes, which CUDA cannot: use auto or false")
-        workers = (self.collector or {}).get("num_workers", 1)
-        check_value("collector.num_workers", workers, int)
-        _at_least("collector.num_workers", workers, 1)
+        _at_least("collector.num_workers", (self.collector or {}).get("num_workers", 1), 1)
 
 
 def check_config(cfg: DictConfig) -> None:
-    """Types and ranges of every key, and the targets of every group, before anything is built."""
+    """Before anything is built: the targets of every group; the keys against the schemas (again: Hydra
+    adds a key given with ``+`` whatever the schema, and never saw a stored configuration); the ranges; the
+    checks across keys."""
+    from marl_sp.schemas import check_schemas
+
     check_targets(cfg)
+    check_schemas(cfg)
     top = {f.name: cfg.get(f.name) for f in fields(RunSettings)}
     top["collector"] = OmegaConf.to_container(cfg.collector) if cfg.get("collector") is not None else None
-    check_node(top, RunSettings, "")
     RunSettings(**top)
-    for group in ("algo", "model", "logger"):
-        if cfg.get(group) is not None and cfg[group].get("_target_"):
-            check_node(cfg[group], _target(cfg[group]), f"{group}.")
     build(cfg.model)  # settings only: their ranges, before any env or network exists
     check_budget(cfg.total_env_steps, build(cfg.algo).frames_per_batch)
     check_env(cfg.env)
@@ -181,19 +180,16 @@ def check_env(env: DictConfig) -> None:
 
 
 def check_selfplay_config(sp: DictConfig) -> None:
-    """The self-play scheme: its own keys (``SelfPlaySettings``), and the gate, sampler and role it names."""
+    """The self-play scheme's ranges (``SelfPlaySettings``), and those of the gate, sampler, role and reward
+    it names (their types are the schemas')."""
     from marl_sp.selfplay.selfplay import SelfPlaySettings
 
-    node = OmegaConf.to_container(sp, resolve=True)
-    check_node(node, SelfPlaySettings, "selfplay.")
-    settings = SelfPlaySettings.from_config(node)
+    settings = SelfPlaySettings.from_config(OmegaConf.to_container(sp, resolve=True))
     if not settings.groups:
         return
     for part in ("gate", "sampler", "role"):
         if sp.get(part) is not None:
-            check_node(sp[part], _target(sp[part]), f"selfplay.{part}.")
             build(sp[part])  # settings only: their ranges
-    check_node(settings.reward, _target(settings.reward), "selfplay.reward.")
     build(OmegaConf.create(settings.reward))
 
 
@@ -342,12 +338,6 @@ def check_targets(node: Any, path: str = "") -> None:
     elif isinstance(node, list):
         for i, value in enumerate(node):
             check_targets(value, f"{path}[{i}]")
-
-
-def _target(node: Any) -> Any:
-    from hydra.utils import get_object
-
-    return get_object(node["_target_"])
 
 
 # ---------------------------------------------------------------- stored configurations

@@ -13,6 +13,7 @@ from marl_sp import CONF_DIR
 from marl_sp.config import build
 from marl_sp.envs.stats import EpisodeStats, mean_records
 from marl_sp.envs.tasks import Task, make_task
+from marl_sp.schemas import register
 
 
 def random_rollout(env, task: Task, steps: int, progress: bool = True) -> dict:
@@ -42,6 +43,9 @@ def random_rollout(env, task: Task, steps: int, progress: bool = True) -> dict:
         agent_steps_per_s=steps * num_envs * n_agents / wall,
     )
     return summary
+
+
+register()  # the schemas conf/'s defaults lists name (rollout.yaml's algo preset has one)
 
 
 @hydra.main(version_base=None, config_path=CONF_DIR, config_name="rollout")

@@ -36,11 +36,14 @@ from marl_sp.loggers import CSVLogger
 from marl_sp.models import ModelFactory
 from marl_sp.ppo import GroupLearner, PPOSettings, as_fragments
 from marl_sp.run import EXIT_STOPPED, LockLost, RunDir, write_text
+from marl_sp.schemas import compose, register
 from marl_sp.selfplay.selfplay import collection_policy, make_selfplay
 from marl_sp.updates import parallel_by_default, update_groups
 
 #: The exit code of a run whose settings were refused (a ``ValueError`` naming the key): 2, a usage error.
 EXIT_REJECTED = 2
+
+register()  # the schemas conf/'s defaults lists name, before Hydra composes
 
 
 class RunStopped(Exception):
@@ -358,17 +361,33 @@ def progress_fields(row: dict, task: Task) -> dict:
     return shown
 
 
-def reject(err: ValueError) -> None:
+def reject(err: ValueError, in_sweep: bool | None = None) -> None:
     """A refused setting: its one line and ``EXIT_REJECTED``, not a traceback. With ``HYDRA_FULL_ERROR=1``,
     and in a sweep (whose other jobs go on; Hydra reports the failed one at the end), raised as it is."""
-    if os.environ.get("HYDRA_FULL_ERROR") == "1" or HydraConfig.get().mode == RunMode.MULTIRUN:
+    if in_sweep is None:
+        in_sweep = HydraConfig.get().mode == RunMode.MULTIRUN
+    if os.environ.get("HYDRA_FULL_ERROR") == "1" or in_sweep:
         raise err
     print(f"error: {err}", file=sys.stderr)
     sys.exit(EXIT_REJECTED)
 
 
+def main() -> None:
+    """The command line: Hydra's app (``run_app``). A single run's overrides are composed first, so that a
+    setting Hydra refuses as it composes (a wrong type, an unknown key or choice) is one line and
+    ``EXIT_REJECTED`` too; with ``HYDRA_FULL_ERROR=1``, or any flag (``-m``, ``--help``, ``--cfg`` ...),
+    Hydra composes and reports alone."""
+    overrides = sys.argv[1:]
+    if os.environ.get("HYDRA_FULL_ERROR") != "1" and not any(a.startswith("-") for a in overrides):
+        try:
+            compose("config", overrides)
+        except ValueError as err:
+            reject(err, in_sweep=False)
+    run_app()
+
+
 @hydra.main(version_base=None, config_path=CONF_DIR, config_name="config")
-def main(cfg: DictConfig) -> None:
+def run_app(cfg: DictConfig) -> None:
     hydra_cfg = HydraConfig.get()
     output_dir = Path(hydra_cfg.runtime.output_dir)
     run_dir = Path(cfg.resume) if cfg.resume else output_dir

@@ -26,3 +26,26 @@ def test_entry_points_run_outside_the_repository(tmp_path, script, expected):
     )
     assert result.returncode == 0, result.stderr[-2000:]
     assert expected in result.stdout
+
+
+def test_train_help_lists_every_config_group_with_its_choices():
+    result = subprocess.run(
+        [sys.executable, "-m", "marl_sp.train", "--help"], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    groups = dict(line.split(": ", 1) for line in result.stdout.splitlines() if ": " in line)
+    expected = {
+        "algo": "ppo_fast, ppo_mpe, ppo_rllib",
+        "env": "adversarial_pursuit, adversarial_pursuit_pettingzoo, battle",
+        "model": "cnn, cnn_padded, mlp",
+        "selfplay": "max_reward, naive, none",
+        "selfplay/gate": "fifo, max_reward, reward_margin",
+        "selfplay/sampler": "delta_uniform, latest, latest_ratio, pfsp, uniform",
+        "selfplay/role": "opponents, restart, teammates",
+        "selfplay/reward": "batch, evaluation, smoothed, window",
+        "logger": "csv, wandb",
+        "experiment": "cpu_repro, default, paper",
+    }
+    for group, choices in expected.items():
+        assert groups.get(group, "").startswith(choices), (group, groups.get(group))
+    assert not any("_schema" in line for line in result.stdout.splitlines()), "schemas are no choices"

@@ -334,8 +334,8 @@ def test_a_non_finite_sgd_step_undoes_the_whole_update(monkeypatch):
         # ranges (issue 20, case 12)
         (["algo.max_grad_norm=-0.5"], r"algo\.max_grad_norm=-0\.5: must be > 0 \(or null: no clipping\)"),
         (["algo.kl_target=-0.01"], r"algo\.kl_target=-0\.01: must be > 0"),
-        (["algo.critic_coeff=-1"], r"algo\.critic_coeff=-1: must be >= 0"),
-        (["algo.value_clip=-1"], r"algo\.value_clip=-1: must be > 0 \(or null"),
+        (["algo.critic_coeff=-1"], r"algo\.critic_coeff=-1\.0: must be >= 0"),  # the schema holds a float
+        (["algo.value_clip=-1"], r"algo\.value_clip=-1\.0: must be > 0 \(or null"),
         (["algo.clip_epsilon=1.5"], r"algo\.clip_epsilon=1\.5: must lie in \(0, 1\)"),
         (["algo.gamma=1.5"], r"algo\.gamma=1\.5: must lie in \(0, 1\]"),
         (["algo.lmbda=-0.1"], r"algo\.lmbda=-0\.1: must lie in \[0, 1\]"),
@@ -346,11 +346,11 @@ def test_a_non_finite_sgd_step_undoes_the_whole_update(monkeypatch):
         (["total_env_steps=100"], r"total_env_steps=100: must be >= algo\.frames_per_batch=200"),
         (
             ["selfplay=naive", "selfplay/sampler=pfsp", "selfplay.sampler.ema=5"],
-            r"sampler\.ema=5: must lie in \(0, 1\]",
+            r"sampler\.ema=5\.0: must lie in \(0, 1\]",
         ),
         (
-            ["selfplay=naive", "selfplay/sampler=pfsp", "+selfplay.sampler.floor=0"],
-            r"sampler\.floor=0: must lie in",
+            ["selfplay=naive", "selfplay/sampler=pfsp", "selfplay.sampler.floor=0"],  # a key of its schema
+            r"sampler\.floor=0\.0: must lie in",
         ),
         (
             ["selfplay=naive", "selfplay.role.frozen_share=1.5"],

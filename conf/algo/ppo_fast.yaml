@@ -1,4 +1,7 @@
 # Settings chosen to learn the most per CPU second (see make bench): larger minibatches, few epochs.
+defaults:
+  - /PPOSettings_schema@_here_
+  - _self_
 _target_: marl_sp.ppo.PPOSettings
 name: ppo_fast
 frames_per_batch: 1000      # env steps per iteration (x75 agent transitions on map 45)

@@ -1,5 +1,8 @@
 # For the MPE envs (25-step episodes, 2-6 agents): fragments of two episodes from 20 worlds, minibatches
 # that fit the smallest group (one agent: 1,000 transitions per iteration), standardised advantages.
+defaults:
+  - /PPOSettings_schema@_here_
+  - _self_
 _target_: marl_sp.ppo.PPOSettings
 name: ppo_mpe
 frames_per_batch: 1000      # env steps per iteration

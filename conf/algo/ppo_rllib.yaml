@@ -1,4 +1,7 @@
 # The paper's Table 1 with RLlib's PPO semantics, so results compare with the paper.
+defaults:
+  - /PPOSettings_schema@_here_
+  - _self_
 _target_: marl_sp.ppo.PPOSettings
 name: ppo_rllib
 frames_per_batch: 4000      # train_batch_size, in env steps: every agent's transition counts (300k on map 45)

@@ -1,4 +1,7 @@
 # Flattened observations through 2x256 tanh layers (RLlib's fcnet); actor and critic separate.
+defaults:
+  - /MLP_schema@_here_
+  - _self_
 _target_: marl_sp.models.MLP
 hidden: [256, 256]
 activation: tanh

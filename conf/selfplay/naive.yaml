@@ -1,9 +1,11 @@
 # The paper's naive self-play: menagerie of 10, newest in / oldest out, uniform sampling. Predators only.
 defaults:
+  - /SelfPlaySettings_schema@_here_
   - gate: fifo
   - sampler: uniform
   - role: teammates
   - reward: smoothed          # what the gate reads: batch, smoothed (RLlib's policy_reward_mean), evaluation
+  - _self_
 name: naive
 groups: [predator]
 size: 10
