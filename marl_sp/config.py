@@ -2,14 +2,15 @@
 allowed; and the one way objects are built from a configuration (``build``).
 
 Types and unknown keys are the schemas' (``marl_sp.schemas``, Hydra's structured configs made from
-``RunSettings``, ``SelfPlaySettings`` and the classes the groups' ``_target_``s name): Hydra refuses them
-as it composes, and ``check_schemas`` applies the same schemas to keys added with ``+`` and to a stored
-configuration. What is left here: the env group's keys (they pass through to the env: ``make_env``'s and
-the env's own keywords, their types from the env's defaults), ranges (checked by the classes themselves,
-their ``__post_init__``/``__init__`` with ``check_range``, which ``check_config`` builds for that before any
-env or network exists) and the checks across keys (the budget against the batch, the map against the env).
-Floats must be finite everywhere. A stored configuration (a checkpoint's, on resume and in evaluate) is
-data: ``check_targets`` allows only the ``_target_``s named in ``TARGETS``, so nothing else it names runs.
+``RunSettings``, ``SelfPlaySettings`` and the classes the groups' ``_target_``s name): Hydra refuses them as
+it composes, and ``check_schemas`` applies the same schemas to keys added with ``+`` and to a stored
+configuration. What is left here: the env group's keys (they pass through to the env: ``make_env``'s and the
+env's own keywords, their types from the env's defaults) and the logger's (``WandbLogger`` takes its run's
+keys from the trainer), ranges (checked by the classes themselves, their ``__post_init__``/``__init__`` with
+``check_range``, which ``check_config`` builds for that before any env or network exists) and the checks
+across keys (the budget against the batch, the map against the env). Floats must be finite everywhere. A
+stored configuration (a checkpoint's, on resume and in evaluate) is data: ``check_targets`` allows only the
+``_target_``s named in ``TARGETS``, so nothing else it names runs.
 """
 
 from __future__ import annotations
@@ -114,6 +115,8 @@ def check_config(cfg: DictConfig) -> None:
     top = {f.name: cfg.get(f.name) for f in fields(RunSettings)}
     top["collector"] = OmegaConf.to_container(cfg.collector) if cfg.get("collector") is not None else None
     RunSettings(**top)
+    if cfg.get("logger") is not None and cfg.logger.get("_target_"):  # no schema: the caller passes some keys
+        check_node(cfg.logger, _target(cfg.logger), "logger.")
     build(cfg.model)  # settings only: their ranges, before any env or network exists
     check_budget(cfg.total_env_steps, build(cfg.algo).frames_per_batch)
     check_env(cfg.env)
@@ -338,6 +341,12 @@ def check_targets(node: Any, path: str = "") -> None:
     elif isinstance(node, list):
         for i, value in enumerate(node):
             check_targets(value, f"{path}[{i}]")
+
+
+def _target(node: Any) -> Any:
+    from hydra.utils import get_object
+
+    return get_object(node["_target_"])
 
 
 # ---------------------------------------------------------------- stored configurations

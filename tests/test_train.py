@@ -394,6 +394,32 @@ def test_bad_overrides_fail_at_start_up_naming_the_value(make_cfg, tmp_path, ove
     assert not (tmp_path / "metrics.csv").exists()
 
 
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("algo.normalize_advantage", "maybe", r"algo\.normalize_advantage='maybe': must be true or false"),
+        ("model.hidden", "wide", r"model\.hidden='wide': must be a list of integers"),
+        ("selfplay.role.frozen_share", "half", r"role\.frozen_share='half': must be a finite number"),
+    ],
+)
+def test_a_stored_config_is_held_to_the_schemas_on_resume(make_cfg, key, value, message):
+    from omegaconf import OmegaConf
+
+    from marl_sp.config import resumed_config
+
+    saved = OmegaConf.create(OmegaConf.to_container(make_cfg(*TINY, "selfplay=naive"), resolve=True))
+    OmegaConf.update(saved, key, value)  # Hydra never composed it: the start-up checks apply the schemas
+    with pytest.raises(ValueError, match=message):
+        check_config(resumed_config(OmegaConf.to_container(saved), make_cfg(*TINY), []))
+
+
+def test_a_key_added_with_plus_is_held_to_its_schema(make_cfg):
+    # Hydra adds a key given with + whatever the schema says
+    cfg = make_cfg(*TINY, "selfplay=naive", "+selfplay.sampler.nonsense=1")
+    with pytest.raises(ValueError, match=r"selfplay\.sampler\.nonsense: unknown key; choices: \[\]"):
+        check_config(cfg)
+
+
 def test_a_budget_of_part_of_an_iteration_is_rounded_up_with_a_warning(make_cfg):
     with pytest.warns(
         UserWarning,
@@ -411,6 +437,17 @@ def test_a_refused_setting_prints_its_one_line_not_a_traceback(tmp_path):
     full = run_cli(*args, HYDRA_FULL_ERROR="1")
     assert full.returncode not in (0, EXIT_REJECTED)
     assert "Traceback" in full.stderr and full.stderr.strip().endswith("must be > 0 (or null: no clipping)")
+
+
+def test_a_setting_hydra_refuses_as_it_composes_prints_its_one_line_too(tmp_path):
+    # a wrong type: refused by the schema while Hydra composes, before the run's own checks
+    args = (*TINY, "algo.num_epochs=abc", f"hydra.run.dir={tmp_path}")
+    result = run_cli(*args, HYDRA_FULL_ERROR="0")
+    assert result.returncode == EXIT_REJECTED
+    assert result.stderr.strip() == "error: algo.num_epochs='abc': must be an integer"
+    full = run_cli(*args, HYDRA_FULL_ERROR="1")
+    assert full.returncode not in (0, EXIT_REJECTED) and "Traceback" in full.stderr
+    assert "num_epochs" in full.stderr and not any(tmp_path.iterdir())
 
 
 def test_unknown_config_group_choice_lists_the_choices():
