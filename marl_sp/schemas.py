@@ -50,7 +50,8 @@ SCHEMA_TARGETS = (
     "marl_sp.selfplay.WindowReward",
     "marl_sp.selfplay.EvaluationReward",
 )
-#: The groups of the primary config: each holds its choice's node, typed by the choice's own schema.
+#: The groups of the primary config, ``Any`` in its schema: each holds its choice's node (typed by the
+#: choice's own schema, where it has one).
 GROUPS = ("algo", "env", "model", "selfplay", "logger")
 #: The self-play scheme's parts (``selfplay.gate`` ...): ``Any`` in its schema, typed by their own.
 SELFPLAY_PARTS = ("gate", "sampler", "role", "reward")
@@ -172,7 +173,7 @@ def check_schemas(cfg: Any) -> None:
     selfplay = node.get("selfplay")
     if isinstance(selfplay, dict):
         _check(selfplay_schema(), selfplay, "selfplay.")
-    for group in ("algo", "model", "logger"):
+    for group in ("algo", "model"):
         _check_target(node.get(group), f"{group}.")
     for part in SELFPLAY_PARTS:
         _check_target((selfplay or {}).get(part), f"selfplay.{part}.")
@@ -226,12 +227,11 @@ def composition_error(err: Exception) -> str:
         return config_error(err.__cause__)
     lines = [line.strip() for line in str(err).splitlines() if line.strip()]
     if isinstance(err, MissingConfigException) and err.options:
-        choices = [o for o in err.options if not o.endswith(SUFFIX)]
-        return f"{lines[0]}; choices: {', '.join(choices)}"
+        return f"{lines[0]}; choices: {', '.join(err.options)}"
     return " ".join(lines)
 
 
-def compose(config_name: str, overrides: list[str], config_dir: str | None = None) -> DictConfig:
+def compose(config_name: str, overrides: list[str]) -> DictConfig:
     """Hydra's compose API on conf/ (the schemas registered), a refused setting raised as a
     ``ValueError`` naming the key."""
     from hydra import compose as hydra_compose
@@ -241,7 +241,7 @@ def compose(config_name: str, overrides: list[str], config_dir: str | None = Non
     from marl_sp import CONF_DIR
 
     register()
-    with initialize_config_dir(config_dir=config_dir or CONF_DIR, version_base=None):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         try:
             return hydra_compose(config_name=config_name, overrides=list(overrides))
         except ConfigCompositionException as err:
