@@ -156,11 +156,9 @@ def test_bad_selfplay_config_fails_at_start_up(make_cfg, tmp_path, overrides, me
 
 @pytest.mark.parametrize("group, choice", [("gate", "best_ever"), ("sampler", "softmax")])
 def test_unknown_gate_or_sampler_names_the_choices(make_cfg, group, choice):
-    from hydra.errors import MissingConfigException
-
-    with pytest.raises(MissingConfigException) as err:
+    with pytest.raises(ValueError) as err:  # Hydra's MissingConfigException in one line (schemas.compose)
         make_cfg("selfplay=naive", f"selfplay/{group}={choice}")
-    assert choice in str(err.value)
+    assert choice in str(err.value) and "\n" not in str(err.value)
     assert ("max_reward" if group == "gate" else "uniform") in str(err.value)
 
 
