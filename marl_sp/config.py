@@ -1,97 +1,50 @@
 """Start-up checks of a run's configuration: fail before any work, naming the key, the value and what is
 allowed.
 
-Every key has a type: the top-level keys' from ``RunSettings``, a group's from the signature of the
-class or function its ``_target_`` names (``PPOSettings``, ``MLP``, the roles, the gates, the samplers,
-``make_env`` and the env's own checks, ``marl_sp.envs.check_env_config``); the self-play scheme's
-own keys' from ``SelfPlaySettings``. A key the target does not take is an error naming the choices. Ranges
-are checked by the classes themselves (their ``__post_init__``/``__init__``, with ``check_range``), which
-``check_config`` builds for that before any env or network exists, and here for what no class owns (the
-budget against the batch, the episode length). Floats must be finite everywhere. A stored configuration (a
-checkpoint's, on resume and in evaluate) is data: ``check_targets`` allows only the ``_target_``s named in
-``marl_sp.building.TARGETS``, so nothing else it names runs. Objects are built from a configuration by
-``marl_sp.building.build``.
+Types and unknown keys are the schemas' (``marl_sp.schemas``, Hydra's structured configs made from
+``RunSettings``, ``SelfPlaySettings`` and the classes the groups' ``_target_``s name): Hydra refuses them as
+it composes, and ``check_schemas`` applies the same schemas to keys added with ``+`` and to a stored
+configuration. What is left here: the env group's keys (they pass through to the env: ``make_env``'s and the
+env's own keywords, their types from the env's defaults) and the logger's (``WandbLogger`` takes its run's
+keys from the trainer), ranges (checked by the classes themselves, their ``__post_init__``/``__init__`` with
+``check_range``, which ``check_config`` builds for that before any env or network exists) and the checks
+across keys (the budget against the batch, the map against the env). Floats must be finite everywhere. A
+stored configuration (a checkpoint's, on resume and in evaluate) is data: ``check_targets`` allows only the
+``_target_``s named in ``marl_sp.building.TARGETS``, so nothing else it names runs. Objects are built from
+a configuration by ``marl_sp.building.build``; the env's own checks are ``marl_sp.envs.check_env_config``.
 """
 
 from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass, fields
+from dataclasses import fields
 from typing import Any
 
-import torch
 from hydra.utils import get_object
 from omegaconf import DictConfig, OmegaConf
 
 from marl_sp.building import build, check_node, check_range, check_targets, check_value
 from marl_sp.envs import check_env_config, make_env
+from marl_sp.schemas import RunSettings, check_schemas
 from marl_sp.selfplay.roles import upgrade_role_config
 from marl_sp.selfplay.selfplay import SelfPlaySettings
 
 #: Hydra's instantiation keys besides ``_target_``; their contents are checked like any other.
 HYDRA_KEYS = ("_args_", "_partial_", "_convert_", "_recursive_")
-DEVICE_TYPES = ("cpu", "cuda")
-
-
-@dataclass
-class RunSettings:
-    """The top-level keys of ``conf/config.yaml`` (the groups aside), with their types and ranges."""
-
-    seed: int = 0
-    device: str = "cpu"
-    total_env_steps: int = 60000
-    train_groups: list[str] | str | None = None
-    resume: str | None = None
-    checkpoint_every: int = 5
-    progress: bool = True
-    torch_threads: int | None = None
-    parallel_updates: bool | str = "auto"
-    metrics_smoothing_episodes: int = 100
-    collector: dict | None = None
-
-    def __post_init__(self) -> None:
-        _at_least("seed", self.seed, 0)
-        if self.seed > 2**31 - 1:
-            raise ValueError(f"seed={self.seed}: must lie in [0, {2**31 - 1}]")
-        _at_least("total_env_steps", self.total_env_steps, 1)
-        _at_least("checkpoint_every", self.checkpoint_every, 1)
-        _at_least("metrics_smoothing_episodes", self.metrics_smoothing_episodes, 1)
-        if self.torch_threads is not None:
-            _at_least("torch_threads", self.torch_threads, 1, "(or null: torch's default)")
-        try:
-            device = torch.device(self.device)
-        except RuntimeError:
-            device = None
-        if device is None or device.type not in DEVICE_TYPES:
-            raise ValueError(f"device={self.device!r}: must be cpu or cuda[:N]")
-        if device.type == "cuda" and not torch.cuda.is_available():
-            raise ValueError(f"device={self.device!r}: CUDA is not available here; use device=cpu")
-        if self.train_groups is not None:
-            groups = [self.train_groups] if isinstance(self.train_groups, str) else list(self.train_groups)
-            if not groups:
-                raise ValueError("train_groups=[]: must name at least one group (or null: all groups)")
-            if len(set(groups)) < len(groups):
-                raise ValueError(f"train_groups={groups}: must name each group once")
-        if self.parallel_updates not in ("auto", True, False):
-            raise ValueError(f"parallel_updates={self.parallel_updates!r}: choices are auto, true, false")
-        if self.parallel_updates is True and torch.device(self.device).type == "cuda":
-            raise ValueError("parallel_updates=true forks processes, which CUDA cannot: use auto or false")
-        workers = (self.collector or {}).get("num_workers", 1)
-        check_value("collector.num_workers", workers, int)
-        _at_least("collector.num_workers", workers, 1)
 
 
 def check_config(cfg: DictConfig) -> None:
-    """Types and ranges of every key, and the targets of every group, before anything is built."""
+    """Before anything is built: the targets of every group; the keys against the schemas (again: Hydra
+    adds a key given with ``+`` whatever the schema, and never saw a stored configuration); the ranges; the
+    checks across keys."""
     check_targets(cfg)
+    check_schemas(cfg)
     top = {f.name: cfg.get(f.name) for f in fields(RunSettings)}
     top["collector"] = OmegaConf.to_container(cfg.collector) if cfg.get("collector") is not None else None
-    check_node(top, RunSettings, "")
     RunSettings(**top)
-    for group in ("algo", "model", "logger"):
-        if cfg.get(group) is not None and cfg[group].get("_target_"):
-            check_node(cfg[group], _target(cfg[group]), f"{group}.")
+    if cfg.get("logger") is not None and cfg.logger.get("_target_"):  # no schema: the caller passes some keys
+        check_node(cfg.logger, _target(cfg.logger), "logger.")
     build(cfg.model)  # settings only: their ranges, before any env or network exists
     check_budget(cfg.total_env_steps, build(cfg.algo).frames_per_batch)
     check_env(cfg.env)
@@ -127,17 +80,14 @@ def check_env(env: DictConfig) -> None:
 
 
 def check_selfplay_config(sp: DictConfig) -> None:
-    """The self-play scheme: its own keys (``SelfPlaySettings``), and the gate, sampler and role it names."""
-    node = OmegaConf.to_container(sp, resolve=True)
-    check_node(node, SelfPlaySettings, "selfplay.")
-    settings = SelfPlaySettings.from_config(node)
+    """The self-play scheme's ranges (``SelfPlaySettings``), and those of the gate, sampler, role and reward
+    it names (their types are the schemas')."""
+    settings = SelfPlaySettings.from_config(OmegaConf.to_container(sp, resolve=True))
     if not settings.groups:
         return
     for part in ("gate", "sampler", "role"):
         if sp.get(part) is not None:
-            check_node(sp[part], _target(sp[part]), f"selfplay.{part}.")
             build(sp[part])  # settings only: their ranges
-    check_node(settings.reward, _target(settings.reward), "selfplay.reward.")
     build(OmegaConf.create(settings.reward))
 
 
