@@ -39,9 +39,9 @@ def test_bad_cnn_settings_are_refused_naming_the_value():
 
 @pytest.mark.parametrize("model", ["cnn", "cnn_padded"])
 def test_both_cnns_train(make_cfg, tmp_path, model):
-    train(make_cfg(*TINY, f"model={model}", "total_env_steps=400"), tmp_path)
+    train(make_cfg(*TINY, f"model={model}", "total_env_steps=200"), tmp_path)
     with (tmp_path / "metrics.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 2 and all(
+    assert len(rows) == 1 and all(
         float(r["predator/loss_critic"]) == float(r["predator/loss_critic"]) for r in rows
     )

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import TINY
+from conftest import TINY, compose_config
 from omegaconf import OmegaConf
 
 from marl_sp.report import main as report_main
@@ -82,12 +82,18 @@ def bounded(code: str, *args: str, timeout: float = 120) -> subprocess.Completed
 SELFPLAY = ["selfplay=naive", "selfplay.size=3"]
 
 
-@pytest.fixture
-def trained(make_cfg, tmp_path) -> Path:
-    """A naive self-play run of one iteration, its checkpoint and snapshots written."""
-    run_dir = tmp_path / "run"
-    train(make_cfg(*TINY, "total_env_steps=200", *SELFPLAY), run_dir)
+@pytest.fixture(scope="module")
+def trained_once(tmp_path_factory) -> Path:
+    run_dir = tmp_path_factory.mktemp("trained") / "run"
+    train(compose_config(*TINY, "total_env_steps=200", *SELFPLAY), run_dir)
     return run_dir
+
+
+@pytest.fixture
+def trained(trained_once, tmp_path) -> Path:
+    """A naive self-play run of one iteration, its checkpoint and snapshots written: a copy of the module's
+    one run for each test, which may spoil it."""
+    return Path(shutil.copytree(trained_once, tmp_path / "run", symlinks=True))
 
 
 MORE = "total_env_steps=400"  # what a resume of ``trained`` asks for

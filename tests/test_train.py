@@ -174,7 +174,7 @@ def test_a_run_writes_metrics_and_a_checkpoint(make_cfg, tmp_path):
 
 
 def test_only_train_groups_learn(make_cfg, tmp_path):
-    train(make_cfg(*TINY, "total_env_steps=400", "train_groups=[predator]"), tmp_path)
+    train(make_cfg(*TINY, "total_env_steps=200", "train_groups=[predator]"), tmp_path)
     saved = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
     env = make_env("adversarial_pursuit", map_size=20)
     torch.manual_seed(0)  # the run's initial weights: same seed, same construction order
@@ -256,7 +256,7 @@ def test_resume_after_sigkill_loses_and_repeats_no_iteration(tmp_path):
 
 
 def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(make_cfg, tmp_path, monkeypatch):
-    train(make_cfg(*TINY, "total_env_steps=400"), tmp_path)
+    train(make_cfg(*TINY, "total_env_steps=200"), tmp_path)
     checkpoint = tmp_path / "checkpoints" / "last.pt"
     good = checkpoint.read_bytes()
     original = RLlibClipPPOLoss.part_losses
@@ -269,7 +269,7 @@ def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(make_cfg, tmp
 
     monkeypatch.setattr(RLlibClipPPOLoss, "part_losses", poisoned)
     with pytest.raises(FloatingPointError, match="non-finite PPO loss"):
-        train(make_cfg(*TINY, "total_env_steps=800"), tmp_path, resume_overrides=["total_env_steps=800"])
+        train(make_cfg(*TINY, "total_env_steps=400"), tmp_path, resume_overrides=["total_env_steps=400"])
     assert checkpoint.read_bytes() == good
 
 

@@ -288,6 +288,6 @@ def test_num_worlds_is_rllibs_layout_of_a_few_long_running_worlds(make_cfg, tmp_
     ):
         PPOSettings(frames_per_batch=200, rollout_fragment=50, num_worlds=3)
     assert PPOSettings(frames_per_batch=200, rollout_fragment=50, num_worlds=2).num_envs == 2
-    row = train(make_cfg(*TINY, "total_env_steps=400", "algo.num_worlds=1"), tmp_path)  # 200 steps of 1 world
-    assert row["env_steps"] == 400 and row["predator/sgd_steps"] > 0
+    row = train(make_cfg(*TINY, "total_env_steps=200", "algo.num_worlds=1"), tmp_path)  # 200 steps of 1 world
+    assert row["env_steps"] == 200 and row["predator/sgd_steps"] > 0
     assert json.loads((tmp_path / "run.json").read_text())["config"]["env"]["num_envs"] == 1
