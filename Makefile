@@ -58,8 +58,10 @@ check-lock: install  ## confirm .venv holds exactly the lock's packages
 run: install  ## the main job: max-reward self-play on map 45, about 5-10 minutes on 2 cores
 	$(PY) -m marl_sp.train selfplay=max_reward
 
-test: install  ## the fast tests (slow ones: make test-slow; all: make test-all)
-	$(PY) -m pytest -m "not slow"
+# The fast tests run in two worker processes (pytest-xdist), one per core of the 2-core machines they are
+# sized for; the slow ones, timed runs and sweeps of their own, one at a time.
+test: install  ## the fast tests, on two cores (slow ones: make test-slow; all: make test-all)
+	$(PY) -m pytest -m "not slow" -n 2
 
 test-slow: install  ## the slow tests: learning runs, sweeps, kill and resume
 	$(PY) -m pytest -m slow

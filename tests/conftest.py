@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
 
 from marl_sp import CONF_DIR
 
@@ -12,11 +16,18 @@ from marl_sp import CONF_DIR
 # `experiment=smoke` and the tests run the same thing.
 TINY = ["experiment=smoke"]
 
+# Under pytest-xdist (`make test` runs `-n 2`) each worker takes its share of torch's threads: two workers
+# of two threads each on two cores would oversubscribe them.
+if "PYTEST_XDIST_WORKER_COUNT" in os.environ:
+    torch.set_num_threads(max(1, torch.get_num_threads() // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+
+
+def compose_config(*overrides: str) -> DictConfig:
+    """The project's config with ``overrides``, as the command line composes it."""
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        return compose(config_name="config", overrides=list(overrides))
+
 
 @pytest.fixture
 def make_cfg():
-    def _make(*overrides: str):
-        with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
-            return compose(config_name="config", overrides=list(overrides))
-
-    return _make
+    return compose_config
