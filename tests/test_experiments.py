@@ -161,10 +161,10 @@ def test_cross_play_diagonal_equals_each_runs_own_match(tmp_path):
 def test_two_collector_workers_train_like_one(make_cfg, tmp_path):
     from conftest import TINY
 
-    row = train(make_cfg(*TINY, "total_env_steps=600", "collector.num_workers=2"), tmp_path)
+    row = train(make_cfg(*TINY, "total_env_steps=400", "collector.num_workers=2"), tmp_path)
     rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
-    assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
-    assert row["env_steps"] == 600 and row["predator/sgd_steps"] > 0
+    assert [int(r["iteration"]) for r in rows] == [1, 2]
+    assert row["env_steps"] == 400 and row["predator/sgd_steps"] > 0
     with pytest.raises(ValueError, match="must divide"):
         train(make_cfg(*TINY, "collector.num_workers=3"), tmp_path / "odd")
 

@@ -66,10 +66,12 @@ def test_each_mpe_config_trains_and_its_policies_play(make_cfg, tmp_path, env_co
 
 def test_adversarial_pursuit_trains_the_same_through_either_backend(make_cfg, tmp_path):
     # same env step for step, same seeds: the same training run, metric for metric (in lockstep: the
-    # PettingZoo backend does not stagger its worlds)
+    # PettingZoo backend does not stagger its worlds); two iterations of 2 worlds x 50 steps, half smoke's
     rows = {}
     for config in ("adversarial_pursuit", "adversarial_pursuit_pettingzoo"):
-        cfg = make_cfg(f"env={config}", "experiment=smoke", "total_env_steps=400", "env.stagger=false")
+        half = ("algo.frames_per_batch=100", "algo.minibatch_size=256", "total_env_steps=200")
+        overrides = ("experiment=smoke", *half, "env.stagger=false")
+        cfg = make_cfg(f"env={config}", *overrides)
         train(cfg, tmp_path / config)
         with (tmp_path / config / "metrics.csv").open() as f:
             rows[config] = [

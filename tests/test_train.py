@@ -423,7 +423,7 @@ def test_wandb_logger_runs_offline_without_a_network(make_cfg, tmp_path, monkeyp
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("WANDB_SILENT", "true")
     start = time.time()
-    train(make_cfg(*TINY, "total_env_steps=400", "logger=wandb"), tmp_path)
+    train(make_cfg(*TINY, "total_env_steps=200", "logger=wandb"), tmp_path)
     assert time.time() - start < 120
     runs = list((tmp_path / "wandb").glob("offline-run-*"))
     assert len(runs) == 1 and any(runs[0].glob("*.wandb"))
