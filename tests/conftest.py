@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
+import torch
+from omegaconf import DictConfig
 
 from marl_sp.schemas import compose, register
 
@@ -13,10 +17,18 @@ register()  # for the tests that compose with Hydra's own API
 # `experiment=smoke` and the tests run the same thing.
 TINY = ["experiment=smoke"]
 
+# Under pytest-xdist (`make test` runs `-n 2`) each worker takes its share of torch's threads: two workers
+# of two threads each on two cores would oversubscribe them.
+if "PYTEST_XDIST_WORKER_COUNT" in os.environ:
+    torch.set_num_threads(max(1, torch.get_num_threads() // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+
+
+def compose_config(*overrides: str) -> DictConfig:
+    """The project's config with ``overrides``, as the command line composes it (a refused setting: a
+    ``ValueError`` naming the key)."""
+    return compose("config", list(overrides))
+
 
 @pytest.fixture
 def make_cfg():
-    def _make(*overrides: str):
-        return compose("config", list(overrides))  # a refused setting: a ValueError naming the key
-
-    return _make
+    return compose_config

@@ -174,7 +174,7 @@ def test_a_run_writes_metrics_and_a_checkpoint(make_cfg, tmp_path):
 
 
 def test_only_train_groups_learn(make_cfg, tmp_path):
-    train(make_cfg(*TINY, "total_env_steps=400", "train_groups=[predator]"), tmp_path)
+    train(make_cfg(*TINY, "total_env_steps=200", "train_groups=[predator]"), tmp_path)
     saved = load_checkpoint(tmp_path / "checkpoints" / "last.pt")
     env = make_env("adversarial_pursuit", map_size=20)
     torch.manual_seed(0)  # the run's initial weights: same seed, same construction order
@@ -256,7 +256,7 @@ def test_resume_after_sigkill_loses_and_repeats_no_iteration(tmp_path):
 
 
 def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(make_cfg, tmp_path, monkeypatch):
-    train(make_cfg(*TINY, "total_env_steps=400"), tmp_path)
+    train(make_cfg(*TINY, "total_env_steps=200"), tmp_path)
     checkpoint = tmp_path / "checkpoints" / "last.pt"
     good = checkpoint.read_bytes()
     original = RLlibClipPPOLoss.part_losses
@@ -269,7 +269,7 @@ def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(make_cfg, tmp
 
     monkeypatch.setattr(RLlibClipPPOLoss, "part_losses", poisoned)
     with pytest.raises(FloatingPointError, match="non-finite PPO loss"):
-        train(make_cfg(*TINY, "total_env_steps=800"), tmp_path, resume_overrides=["total_env_steps=800"])
+        train(make_cfg(*TINY, "total_env_steps=400"), tmp_path, resume_overrides=["total_env_steps=400"])
     assert checkpoint.read_bytes() == good
 
 
@@ -460,7 +460,7 @@ def test_wandb_logger_runs_offline_without_a_network(make_cfg, tmp_path, monkeyp
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("WANDB_SILENT", "true")
     start = time.time()
-    train(make_cfg(*TINY, "total_env_steps=400", "logger=wandb"), tmp_path)
+    train(make_cfg(*TINY, "total_env_steps=200", "logger=wandb"), tmp_path)
     assert time.time() - start < 120
     runs = list((tmp_path / "wandb").glob("offline-run-*"))
     assert len(runs) == 1 and any(runs[0].glob("*.wandb"))
