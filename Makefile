@@ -108,11 +108,14 @@ rllib: install  ## ppo_rllib on map 45 for 40k env steps, baseline (SELFPLAY=max
 	$(PY) -m marl_sp.train experiment=rllib_cpu selfplay=$(SELFPLAY) hydra.run.dir=$(RLLIB_DIR)/$(SELFPLAY)
 	$(PY) -m marl_sp.report $(RLLIB_DIR) --out $(RLLIB_DIR)/report
 
-# The paper's comparison at CPU scale, its report and cross-play, into $(REPRO_DIR) (outputs/: a rerun never
-# overwrites what docs/results ships); run again after a kill: it finishes the stopped jobs and skips the
-# complete ones. `make publish` then ships its runs' logs into docs/results/runs and rebuilds docs/results.
+# The paper's comparison at CPU scale, the max-reward runs' candidates evaluated again (candidates.csv), its
+# report and cross-play, into $(REPRO_DIR) (outputs/: a rerun never overwrites what docs/results ships); run
+# again after a kill: it finishes the stopped jobs and skips the complete ones (and the runs whose
+# candidates.csv is complete). `make publish` then ships its runs' logs into docs/results/runs and rebuilds
+# docs/results.
 reproduce: install  ## the paper's comparison at CPU scale, into outputs/cpu_repro (make publish: into docs/results)
 	$(PY) -m marl_sp.train -m experiment=cpu_repro hydra.sweep.dir=$(REPRO_DIR)
+	$(PY) -m marl_sp.evaluate candidates $(REPRO_DIR)/*selfplay=max_reward*
 	$(PY) -m marl_sp.report $(REPRO_DIR) --out $(REPRO_DIR)/report
 	$(PY) -m marl_sp.evaluate $(REPRO_DIR) --episodes 2 --out $(REPRO_DIR)/evaluation \
 		--gif "$(REPRO_DIR)/experiment=cpu_repro,seed=0,selfplay=max_reward"
@@ -131,10 +134,12 @@ publish: install  ## ship $(REPRO_DIR)'s run logs into docs/results/runs, its cr
 report: install  ## rebuild every table, CSV and figure of docs/results from its shipped runs (docs/results/runs)
 	$(call rebuild,docs/results)
 
-# The menagerie-size study (conf/experiment/size_study.yaml: about 2.8 hours on 2 cores) and its report,
-# into $(SIZE_DIR); run again after a kill: it finishes the stopped jobs and skips the complete ones.
+# The menagerie-size study (conf/experiment/size_study.yaml: about 2.8 hours on 2 cores), its candidates
+# evaluated again and its report, into $(SIZE_DIR); run again after a kill: it finishes the stopped jobs and
+# skips the complete ones.
 size-study: install  ## max-reward at menagerie sizes 1, 3, 10, 30 x 5 seeds, into outputs/size_study (make publish-size: into docs/results/size)
 	$(PY) -m marl_sp.train -m experiment=size_study hydra.sweep.dir=$(SIZE_DIR)
+	$(PY) -m marl_sp.evaluate candidates $(SIZE_DIR)
 	$(PY) -m marl_sp.report $(SIZE_DIR) --out $(SIZE_DIR)/report
 	@echo "results: $(SIZE_DIR)/report; make publish-size ships them into docs/results/size"
 

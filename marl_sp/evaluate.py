@@ -8,18 +8,27 @@ interval), the first score by group of runs (IQM over runs and probability of im
 OpenSkill ratings of both groups' policies, a heatmap of the first score, and optionally an episode
 rendered to GIF. Reward curves say how a run did against its own opponents; this says which
 policy is better against everyone's.
+
+``python -m marl_sp.evaluate candidates RUN_OR_SWEEP_DIR ... [--episodes N] [--worlds W] [--seed S]``
+plays every candidate the gate judged in runs that kept them (``selfplay.keep_candidates``) again, against
+the policies the gate's evaluation played it against, in seeded episodes disjoint from the gate's, and
+writes ``candidates.csv`` in each run dir (``candidates``).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import torch
 from omegaconf import OmegaConf
+from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
+from torchrl._utils import seed_generator
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from marl_sp import evidence
@@ -29,15 +38,23 @@ from marl_sp.envs.stats import EpisodeStats
 from marl_sp.envs.tasks import CrossPlay, Task, make_task
 from marl_sp.ppo import make_actor
 from marl_sp.run import (
+    CANDIDATE_FIELDS,
+    Run,
     RunDir,
+    RunDirLocked,
     csv_lines,
     find_runs,
     inside,
     markdown_text,
     output_root,
+    read_candidates,
+    read_events,
     usable_runs,
+    write_csv,
     write_text,
 )
+from marl_sp.selfplay.menagerie import CandidateArchive
+from marl_sp.selfplay.rewards import REWARDS, EvaluationReward, RewardContext, reward_node
 
 
 @torch.no_grad()
@@ -344,7 +361,162 @@ def render_gif(env, policies: dict, path: str | Path, steps: int | None = None, 
     return path
 
 
+# ---------------------------------------------------------------- the gate's candidates, evaluated again
+
+
+def world_seeds(seed: int, worlds: int) -> list[int]:
+    """The seeds ``env.set_seed(seed)`` gives an env's worlds: ``seed`` for the first, each next one the
+    next of TorchRL's chain (``seed_generator``), as ``MAgentEnv`` and TorchRL's ``SerialEnv`` do."""
+    seeds = [int(seed)]
+    while len(seeds) < worlds:
+        seeds.append(seed_generator(seeds[-1]))
+    return seeds
+
+
+def independent_evaluation(
+    config: dict, episodes: int | None = None, worlds: int | None = None, seed: int | None = None
+) -> EvaluationReward:
+    """The evaluation of a run's candidates: the gate's own (``selfplay.reward``, when it is
+    ``evaluation``; else that reward's defaults), with ``episodes`` and ``worlds`` where given, played
+    from another seed. The gate seeds torch and its worlds from its ``seed`` (``world_seeds``) and plays
+    whole episodes from there; by default this one starts at the next seed of the chain after the gate's
+    worlds, so its worlds' seeds continue the chain past the gate's. A ``seed`` whose worlds' seeds
+    include one of the gate's is refused."""
+    node = reward_node((config.get("selfplay") or {}).get("reward"))
+    gate = build(OmegaConf.create(node)) if node.get("_target_") == REWARDS["evaluation"] else None
+    gate = gate or EvaluationReward()
+    worlds = worlds or gate.worlds
+    theirs = world_seeds(gate.seed, gate.worlds)
+    if seed is None:
+        seed = seed_generator(theirs[-1])
+    shared = sorted(set(world_seeds(seed, worlds)) & set(theirs))
+    if shared:
+        raise ValueError(
+            f"--seed {seed}: its worlds' seeds {shared} are the gate's (seed {gate.seed}, {gate.worlds} "
+            "worlds); the independent evaluation needs episodes of its own (without --seed: the seeds "
+            "after the gate's)"
+        )
+    return EvaluationReward(episodes=episodes or gate.episodes, worlds=worlds, seed=seed)
+
+
+def gated_candidates(run: Run) -> list[dict]:
+    """The candidates the gate judged, in order: the ``admit`` and ``reject`` events of ``menagerie.jsonl``
+    after iteration 0 (where the initial policy is admitted, not gated), with the gate's score."""
+    events = read_events(RunDir(run.path).menagerie_log, run.path)
+    return [
+        {
+            "group": e["group"],
+            "id": e["id"],
+            "iteration": e["iteration"],
+            "event": e["event"],
+            "gate_score": math.nan if e.get("reward") is None else float(e["reward"]),
+        }
+        for e in events
+        if e["event"] in ("admit", "reject") and e["iteration"] > 0
+    ]
+
+
+def evaluate_candidates(run: Run, evaluation: EvaluationReward) -> list[dict]:
+    """``candidates.csv``'s rows for one run that kept its candidates: each candidate's match read back
+    (``CandidateArchive``: the candidate and the policies the gate's evaluation played it against,
+    shape-checked against the run's model), played by ``evaluation`` (``EvaluationReward.records``)."""
+    check_targets(run.config)  # a stored config is data: only this project's classes may be built from it
+    env_cfg = dict(run.config["env"], stagger=False, return_state=False, device="cpu")
+    check_uninterpolated(env_cfg)  # a stored config is read as written: nothing in it is resolved
+    make_env = lambda worlds: build(OmegaConf.create(env_cfg), num_envs=worlds)  # noqa: E731
+    env = make_env(1)
+    model = build(OmegaConf.create(run.config["model"]))
+    actors = {g: make_actor(env, g, model).requires_grad_(False) for g in env.group_map}
+    like = TensorDict({g: TensorDict.from_module(a) for g, a in actors.items()})
+    task = make_task(env_cfg)
+    rows = []
+    for candidate in gated_candidates(run):
+        group = candidate["group"]
+        archive = CandidateArchive(RunDir(run.path).kept_candidates(group), run.path)
+        folder = archive.folder(candidate["id"])
+        if not folder.is_dir():
+            raise FileNotFoundError(
+                f"{folder}: candidate {candidate['id']} of {group}, gated at iteration "
+                f"{candidate['iteration']}, was not kept (runs keep them with selfplay.keep_candidates=true)"
+            )
+        match = archive.read(candidate["id"], like)
+        for g, actor in actors.items():
+            TensorDict.from_module(actor).data.copy_(match[g])
+        evaluation.bind(RewardContext(group, policies=actors, make_env=make_env, task=task))
+        records = evaluation.records(actors[group])
+        hits = [r[f"{group}/hits_per_agent"] for r in records if f"{group}/hits_per_agent" in r]
+        rows.append(
+            {
+                **candidate,
+                "reward_per_agent": float(np.mean([r[f"{group}/reward_per_agent"] for r in records])),
+                "hits_per_agent": float(np.mean(hits)) if hits else math.nan,
+                "episodes": len(records),
+                "seed": evaluation.seed,
+            }
+        )
+    return rows
+
+
+def candidates_main(argv: list[str] | None = None) -> list[Path]:
+    """``python -m marl_sp.evaluate candidates ...``: ``candidates.csv`` in every complete self-play run
+    given (or found below a sweep dir given) that kept its candidates, written while holding the run dir's
+    lock. A run whose ``candidates.csv`` already holds every candidate at these settings is skipped, so a
+    command cut short is run again to finish."""
+    parser = argparse.ArgumentParser(
+        prog="python -m marl_sp.evaluate candidates",
+        description="Evaluate every candidate the gate judged again, in episodes disjoint from the gate's",
+    )
+    parser.add_argument("runs", nargs="+", help="run dirs, or sweep dirs to search for runs")
+    parser.add_argument("--episodes", type=int, default=None, help="per candidate (default: the gate's)")
+    parser.add_argument("--worlds", type=int, default=None, help="played at once (default: the gate's)")
+    parser.add_argument("--seed", type=int, default=None, help="default: the chain's seeds after the gate's")
+    args = parser.parse_args(argv)
+    runs = [r for r in usable_runs(find_runs(args.runs)) if r.scheme != "none"]
+    kept = [r for r in runs if (r.config.get("selfplay") or {}).get("keep_candidates")]
+    for run in (r for r in runs if r not in kept):
+        print(
+            f"warning: {run.path}: selfplay.keep_candidates=false, no candidates kept; left out",
+            file=sys.stderr,
+        )
+    if not kept:
+        raise FileNotFoundError(
+            f"no complete self-play run in {args.runs} kept its candidates (selfplay.keep_candidates=true)"
+        )
+    written = []
+    for run in kept:
+        run_dir = RunDir(run.path)
+        evaluation = independent_evaluation(run.config, args.episodes, args.worlds, args.seed)
+        planned = [(c["group"], c["id"], evaluation.episodes, evaluation.seed) for c in gated_candidates(run)]
+        done = read_candidates(run_dir.candidates, run.path)
+        if [(r["group"], r["id"], r["episodes"], r["seed"]) for r in done] == planned:
+            print(f"complete, skipped: {run_dir.candidates}", file=sys.stderr)
+            continue
+        start = time.perf_counter()
+        try:
+            with run_dir.writing():  # no training run resumes here meanwhile
+                rows = evaluate_candidates(run, evaluation)
+                table = [[_cell(r[k]) for k in CANDIDATE_FIELDS] for r in rows]
+                write_csv(run_dir.candidates, list(CANDIDATE_FIELDS), table, run.path)
+        except RunDirLocked as err:
+            print(f"warning: {err}; left out", file=sys.stderr)
+            continue
+        steps = sum(r["episodes"] for r in rows) * (run.config["env"].get("max_cycles") or 0)
+        seconds = time.perf_counter() - start
+        print(f"{run.name}: {len(rows)} candidates, {steps:,} env steps, {seconds:.0f} s", file=sys.stderr)
+        print(run_dir.candidates)
+        written.append(run_dir.candidates)
+    return written
+
+
+def _cell(value):
+    """A CSV cell: NaN empty, as metrics.csv writes it."""
+    return "" if isinstance(value, float) and math.isnan(value) else value
+
+
 def main(argv: list[str] | None = None) -> list[Path]:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["candidates"]:
+        return candidates_main(argv[1:])
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", help="run dirs, or sweep dirs to search for runs")
     parser.add_argument("--episodes", type=int, default=2, help="episodes per world per pair")

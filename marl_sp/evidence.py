@@ -1,7 +1,8 @@
 """The report's statistics, as Agarwal et al. 2021 ("Deep RL at the edge of the statistical precipice")
 recommend, through their ``rliable`` package: per group the interquartile mean (IQM) over seeds with a
 stratified-bootstrap 95% CI, the probability of improvement of one group over another with its CI, and
-performance profiles; and the rules that turn them into a verdict on each of the paper's claims.
+performance profiles; the rank correlation of the gate's scores with an independent evaluation
+(``rank_correlation``); and the rules that turn them into a verdict on each of the paper's claims.
 
 Every bootstrap is seeded (``seed``) and its number of resamples is a parameter (``reps``). rliable draws
 its resamples from NumPy's global generator (its ``random_state`` seeds only arch's, which it does not
@@ -292,6 +293,42 @@ def mean_interval(values: Any) -> Interval:
         return Interval(float(x.mean()) if x.size else math.nan, math.nan, math.nan)
     half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
     return Interval(float(x.mean()), float(x.mean()) - half, float(x.mean()) + half)
+
+
+def rank_correlation(x: Any, y: Any, reps: int = REPS, seed: int = SEED) -> Interval:
+    """Spearman's rank correlation of paired values (ties share their mean rank; pairs with a NaN left
+    out), with a percentile-bootstrap 95% CI from ``reps`` resamples of the pairs (seeded; resamples
+    whose ranks are all tied, which have no correlation, left out). NaN with fewer than 3 pairs.
+
+    E.g. a run's candidates: the gate's score of each against an independent evaluation of it. The pairs
+    are resampled as if exchangeable; consecutive candidates of one run are alike, so the interval is, if
+    anything, narrower than it should be."""
+    x, y = np.asarray(x, dtype=float).reshape(-1), np.asarray(y, dtype=float).reshape(-1)
+    if x.shape != y.shape:
+        raise ValueError(f"rank_correlation: {x.size} values against {y.size}; they must be pairs")
+    keep = ~(np.isnan(x) | np.isnan(y))
+    x, y = x[keep], y[keep]
+    if x.size < 3:
+        return NAN_INTERVAL
+    point = float(_spearman(x[None], y[None])[0])
+    resampled = np.random.default_rng(seed).integers(0, x.size, size=(reps, x.size))
+    boot = _spearman(x[resampled], y[resampled])
+    boot = boot[~np.isnan(boot)]
+    if not boot.size:
+        return Interval(point, math.nan, math.nan)
+    low, high = np.percentile(boot, [50 * (1 - CONFIDENCE), 50 * (1 + CONFIDENCE)])
+    return Interval(point, float(low), float(high))
+
+
+def _spearman(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Spearman's correlation of each row of ``x`` with the same row of ``y`` (n_rows, n_pairs): the
+    Pearson correlation of their ranks; NaN for a row whose ranks are all tied."""
+    from scipy.stats import rankdata
+
+    rx, ry = (r - r.mean(axis=1, keepdims=True) for r in (rankdata(x, axis=1), rankdata(y, axis=1)))
+    spread = np.sqrt((rx**2).sum(axis=1) * (ry**2).sum(axis=1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(spread > 0, (rx * ry).sum(axis=1) / spread, np.nan)
 
 
 # ---------------------------------------------------------------- the paper's claims

@@ -9,8 +9,9 @@ the sampled member's age), ``profiles.png`` (performance profiles of the final v
 ``summary.md`` / ``summary.csv`` (final, best, steps to a threshold, collapse, and the IQM of the final
 value and of the area under the curve with 95% CIs, per label and metric), ``comparisons.csv`` (the
 probability of improvement of each label over each other, with its CI), the paper's claims with a verdict
-each in ``summary.md``, and the gate's activity per run in ``gate.csv`` and ``gate.png``. The statistics
-and the verdict rules are in ``marl_sp.evidence``.
+each in ``summary.md``, the gate's activity per run in ``gate.csv`` and ``gate.png``, and, for runs whose
+candidates were evaluated again (``candidates.csv``), the rank correlation of the gate's scores with that
+evaluation in ``gate_correlation.csv``. The statistics and the verdict rules are in ``marl_sp.evidence``.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from marl_sp.run import (
     inside,
     markdown_text,
     output_root,
+    read_candidates,
     read_events,
     selfplay_sizes,
     usable_runs,
@@ -375,6 +377,58 @@ def gate_rows(runs: list[Run]) -> list[dict[str, Any]]:
                     "first_reject_env_steps": math.nan if first is None else _steps_at(run, first),
                     "sampled_age_iterations": age,
                     "sampled_age_env_steps": age * frames_per_batch(run),
+                }
+            )
+    return rows
+
+
+# ---------------------------------------------------------------- the gate's scores, checked
+
+CORRELATION_FIELDS = (
+    "run",
+    "label",
+    "seed",
+    "policy_group",
+    "candidates",
+    "episodes",
+    "spearman_reward",
+    "reward_ci_low",
+    "reward_ci_high",
+    "spearman_hits",
+    "hits_ci_low",
+    "hits_ci_high",
+)
+
+
+def correlation_rows(runs: list[Run], reps: int = evidence.REPS, seed: int = evidence.SEED) -> list[dict]:
+    """The rows of gate_correlation.csv: per run with a ``candidates.csv`` (``marl_sp.evaluate
+    candidates``) and per group in it, Spearman's rank correlation over its candidates of the gate's
+    score with the independent evaluation's reward per agent, and with its hits per agent, each with its
+    bootstrap 95% CI (``evidence.rank_correlation``)."""
+    rows = []
+    for run in runs:
+        table = read_candidates(RunDir(run.path).candidates, run.path)
+        for group in dict.fromkeys(r["group"] for r in table):
+            mine = [r for r in table if r["group"] == group]
+            gate = [r["gate_score"] for r in mine]
+            reward, hits = (
+                evidence.rank_correlation(gate, [r[key] for r in mine], reps, seed)
+                for key in ("reward_per_agent", "hits_per_agent")
+            )
+            rows.append(
+                {
+                    "run": run.name,
+                    "label": run.group,
+                    "seed": run.seed,
+                    "policy_group": group,
+                    "candidates": len(mine),
+                    "episodes": min(r["episodes"] for r in mine),
+                    "spearman_reward": reward.point,
+                    "reward_ci_low": reward.low,
+                    "reward_ci_high": reward.high,
+                    "spearman_hits": hits.point,
+                    "hits_ci_low": hits.low,
+                    "hits_ci_high": hits.high,
                 }
             )
     return rows
@@ -738,11 +792,14 @@ def markdown_summary(
     reps: int = evidence.REPS,
     seed: int = evidence.SEED,
     min_seeds: int = evidence.MIN_SEEDS,
+    correlations: list[dict[str, Any]] | None = None,
 ) -> str:
     """summary.md: a header, the runs left out and why, the definitions, the paper's claims with their
     verdicts on each metric ``claims`` holds them for, one table per metric, the comparisons on those
-    metrics, the menagerie-size section (when the runs vary ``selfplay.size``), and the gate's activity. Text
-    from the run dirs (names, paths, errors) is escaped (``markdown_text``): it cannot start a line."""
+    metrics, the menagerie-size section (when the runs vary ``selfplay.size``), the gate's activity and
+    the rank correlation of its scores with an independent evaluation (``correlations``, where runs have
+    it). Text from the run dirs (names, paths, errors) is escaped (``markdown_text``): it cannot start a
+    line."""
     lines = [
         f"# Sweep summary: `{markdown_text(sweep_dir)}`",
         "",
@@ -791,6 +848,8 @@ def markdown_summary(
         lines += _size_section(runs, gate or [], reps, seed)
     if gate is not None:
         lines += _gate_table(gate)
+    if correlations:
+        lines += _correlation_table(correlations, reps, seed)
     return "\n".join(lines) + "\n"
 
 
@@ -948,6 +1007,32 @@ def _gate_table(rows: list[dict[str, Any]]) -> list[str]:
     return out
 
 
+def _correlation_table(rows: list[dict[str, Any]], reps: int, seed: int) -> list[str]:
+    out = [
+        "",
+        "## The gate's scores against an independent evaluation (gate_correlation.csv)",
+        "",
+        "Per run and group, over the candidates the gate judged: Spearman's rank correlation ρ of the "
+        "gate's score of each with an independent evaluation of it (`python -m marl_sp.evaluate "
+        "candidates`: the same match, the candidate against the policies the gate played it against, in "
+        "seeded episodes disjoint from the gate's), on the reward per agent and on the hits per agent of "
+        f"the current policy's agents; [95% CI]: percentile bootstrap of {reps} resamples of the candidates "
+        f"(seed {seed}), which treats them as exchangeable (consecutive ones are alike: if anything too "
+        "narrow).",
+        "",
+        "| run | group | candidates | episodes each | ρ(gate, reward) [95% CI] | ρ(gate, hits) [95% CI] |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        reward = _ci(r["spearman_reward"], r["reward_ci_low"], r["reward_ci_high"])
+        hits = _ci(r["spearman_hits"], r["hits_ci_low"], r["hits_ci_high"])
+        out.append(
+            f"| {markdown_text(r['run'])} | {markdown_text(r['policy_group'])} | {r['candidates']} "
+            f"| {r['episodes']} | {reward} | {hits} |"
+        )
+    return out
+
+
 def _metric_table(rows: list[dict[str, Any]], shown: Metric) -> list[str]:
     if not rows:
         return []
@@ -1059,8 +1144,9 @@ def main(argv: list[str] | None = None) -> list[Path]:
         written.append(plot_gate(runs, gate, output("gate.png")))
     used = {r.path for r in runs}
     left_out = [r for r in find_runs([args.sweep_dir], max_depth=MAX_DEPTH) if r.path not in used]
+    correlations = correlation_rows(runs, reps, seed)
     summary = markdown_summary(
-        runs, rows, args.sweep_dir, left_out, claims, compared, gate, reps, seed, args.min_seeds
+        runs, rows, args.sweep_dir, left_out, claims, compared, gate, reps, seed, args.min_seeds, correlations
     )
     write_text(output("summary.md"), summary)
     written += [
@@ -1068,6 +1154,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
         write_csv(rows, output("summary.csv")),
         write_csv(compared, output("comparisons.csv"), COMPARISON_FIELDS),
         write_csv(gate, output("gate.csv"), list(GATE_FIELDS)),
+        write_csv(correlations, output("gate_correlation.csv"), list(CORRELATION_FIELDS)),
     ]
     for path in written:
         print(path)

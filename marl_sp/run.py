@@ -334,6 +334,50 @@ def read_events(path: str | os.PathLike, root: str | os.PathLike | None = None) 
     return records
 
 
+#: The columns of a run's ``candidates.csv``: per gated candidate (``group``, its snapshot ``id``, the
+#: ``iteration`` it was gated at, the gate's ``event`` and ``gate_score``), the independent evaluation's
+#: ``reward_per_agent`` and ``hits_per_agent`` (empty where the env's task counts no hits) over its
+#: ``episodes``, played from ``seed``.
+CANDIDATE_FIELDS = (
+    "group",
+    "id",
+    "iteration",
+    "event",
+    "gate_score",
+    "reward_per_agent",
+    "hits_per_agent",
+    "episodes",
+    "seed",
+)
+_CANDIDATE_TYPES = {"id": int, "iteration": int, "episodes": int, "seed": int}
+
+
+def read_candidates(path: str | os.PathLike, root: str | os.PathLike | None = None) -> list[dict[str, Any]]:
+    """The rows of a ``candidates.csv`` (``read_csv`` within ``root``; none if there is no file), typed:
+    integers, floats (an empty cell is NaN) and strings (``group``, ``event``). A file without
+    ``CANDIDATE_FIELDS`` as its header, with torn rows or with a cell that is not its column's type is a
+    ``RunDirError`` naming the file, the row and the column."""
+    header, rows, torn = read_csv(path, root)
+    if not header and not rows:
+        return []
+    if tuple(header) != CANDIDATE_FIELDS or torn:
+        why = "torn rows" if torn else f"the header {header[:12]}"
+        raise RunDirError(f"{path} is no candidates table ({why}); its columns are {list(CANDIDATE_FIELDS)}")
+    out = []
+    for number, row in enumerate(rows, 1):
+        record: dict[str, Any] = {}
+        for name, cell in zip(CANDIDATE_FIELDS, row, strict=True):
+            kind = _CANDIDATE_TYPES.get(name, str if name in ("group", "event") else float)
+            try:
+                record[name] = math.nan if kind is float and cell == "" else kind(cell)
+            except ValueError:
+                raise RunDirError(
+                    f"{path}: row {number}, column {name}: {cell[:40]!r} is not {kind.__name__}"
+                ) from None
+        out.append(record)
+    return out
+
+
 def _is_int(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
@@ -371,6 +415,15 @@ class RunDir:
         """The folder of a group's snapshots."""
         return self.path / "menagerie" / group
 
+    def kept_candidates(self, group: str) -> Path:
+        """The folder of a group's gated candidates, kept with ``selfplay.keep_candidates``."""
+        return self.path / "candidates" / group
+
+    @property
+    def candidates(self) -> Path:
+        """The independent evaluation of the kept candidates (``marl_sp.evaluate candidates``)."""
+        return self.path / "candidates.csv"
+
     @property
     def status_file(self) -> Path:
         return self.path / "run.json"
@@ -393,7 +446,7 @@ class RunDir:
         """
         self.path.mkdir(parents=True, exist_ok=True)
         layout = (self.lock_file, self.status_file, self.metrics, self.menagerie_log, self.checkpoint)
-        for part in (*layout, self.path / "menagerie"):
+        for part in (*layout, self.path / "menagerie", self.path / "candidates"):
             inside(self.path, part)
         lock = FileLock(self.lock_file, timeout=0, preserve_lock_file=True)
         try:
@@ -765,6 +818,7 @@ def read_run(path: Path) -> Run:
     except ValueError as err:
         raise RunDirError(f"{source}: {err}") from None
     read_events(run_dir.menagerie_log, path)  # report reads them: a malformed log leaves the run out
+    read_candidates(run_dir.candidates, path)  # and these
     done = int(columns["iteration"][-1]) if len(columns.get("iteration", [])) else 0
     planned = status.get("iterations") or _planned(config)
     state = status.get("state")
@@ -891,9 +945,10 @@ def usable_runs(runs: list[Run], include_incomplete: bool = False) -> list[Run]:
     return keep
 
 
-#: What a shipped run holds: everything the report reads (its rows, its gate's events, its status and
-#: configuration), a few hundred KB a run; checkpoints and snapshots stay behind.
-SHIPPED = ("metrics.csv", "menagerie.jsonl", "run.json")
+#: What a shipped run holds: everything the report reads (its rows, its gate's events, the independent
+#: evaluation of its candidates, its status and configuration), a few hundred KB a run; checkpoints,
+#: snapshots and kept candidates stay behind.
+SHIPPED = ("metrics.csv", "menagerie.jsonl", "candidates.csv", "run.json")
 
 
 def ship_runs(sweep_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Path]:

@@ -561,7 +561,36 @@ def test_verdicts_on_hunting_beside_the_papers_metric_which_says_what_it_counts(
 # ---------------------------------------------------------------- shipped runs
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
-TABLES = ("summary.md", "summary.csv", "comparisons.csv", "gate.csv")
+TABLES = ("summary.md", "summary.csv", "comparisons.csv", "gate.csv", "gate_correlation.csv")
+
+
+def write_candidates(job: Path, seed: int) -> list[dict[str, float]]:
+    """A candidates.csv as ``marl_sp.evaluate candidates`` writes it, for the gate log's candidates: the
+    independent reward a noisy copy of the gate's score; the hits minus the score for the first 6
+    candidates, empty for the others."""
+    from marl_sp.run import CANDIDATE_FIELDS, write_csv
+
+    events = [json.loads(line) for line in (job / "menagerie.jsonl").read_text().splitlines()]
+    gated = [e for e in events if e["event"] in ("admit", "reject") and e["iteration"] > 0]
+    rng = np.random.default_rng(seed)
+    rows = []
+    for k, e in enumerate(gated):
+        score = float(k % 7 + seed)
+        reward = score + float(rng.normal())
+        row = [
+            "predator",
+            e["id"],
+            e["iteration"],
+            e["event"],
+            score,
+            reward,
+            (-score if k < 6 else ""),
+            16,
+            7,
+        ]
+        rows.append(dict(zip(CANDIDATE_FIELDS, row, strict=True)))
+    write_csv(job / "candidates.csv", list(CANDIDATE_FIELDS), [list(r.values()) for r in rows])
+    return rows
 
 
 def test_the_report_rebuilds_byte_for_byte_from_shipped_runs(tmp_path: Path) -> None:
@@ -573,17 +602,50 @@ def test_the_report_rebuilds_byte_for_byte_from_shipped_runs(tmp_path: Path) -> 
     for job in sweep.iterdir():
         config = OmegaConf.to_container(OmegaConf.load(job / ".hydra" / "config.yaml"))
         (job / "run.json").write_text(json.dumps({"state": "complete", "config": config}))
+        if "max_reward" in job.name:
+            write_candidates(job, int(job.name[-1]))
     main([str(sweep), "--out", str(tmp_path / "from_sweep"), "--reps", "50"])
     ship_runs(sweep, tmp_path / "shipped")
     assert sorted(p.name for p in (tmp_path / "shipped").rglob("*") if p.is_file()) == sorted(
-        ["metrics.csv", "menagerie.jsonl", "run.json"] * 10 + ["metrics.csv", "run.json"] * 5
+        ["metrics.csv", "menagerie.jsonl", "run.json"] * 10
+        + ["metrics.csv", "run.json"] * 5
+        + ["candidates.csv"] * 5
     )
+    assert len(read_rows(tmp_path / "from_sweep" / "gate_correlation.csv")) == 5
     main([str(tmp_path / "shipped"), "--out", str(tmp_path / "from_shipped"), "--reps", "50"])
     for name in TABLES:
         built = (tmp_path / "from_shipped" / name).read_text()
         assert built == (tmp_path / "from_sweep" / name).read_text().replace(
             str(sweep), str(tmp_path / "shipped")
         )
+
+
+def test_the_report_gives_each_runs_rank_correlation_of_gate_and_independent_scores(tmp_path: Path) -> None:
+    """gate_correlation.csv and summary.md give, per run with a candidates.csv, ``evidence.rank_correlation``
+    of the gate's scores with the independent reward and hits (NaN hits left out); other runs have none."""
+    sweep = claims_sweep(tmp_path / "sweep", {"naive": "late", "max_reward": "rising"}, seeds=2)
+    tables = {seed: write_candidates(sweep / f"selfplay=max_reward,seed={seed}", seed) for seed in (0, 1)}
+    main([str(sweep), "--out", str(tmp_path / "out"), "--reps", "200"])
+    got = read_rows(tmp_path / "out" / "gate_correlation.csv")
+    assert [(r["run"], r["policy_group"]) for r in got] == [
+        ("max_reward s0", "predator"),
+        ("max_reward s1", "predator"),
+    ]
+    summary = (tmp_path / "out" / "summary.md").read_text()
+    assert "## The gate's scores against an independent evaluation (gate_correlation.csv)" in summary
+    for row, (seed, table) in zip(got, tables.items(), strict=True):
+        gate = [r["gate_score"] for r in table]
+        reward = evidence.rank_correlation(gate, [r["reward_per_agent"] for r in table], 200)
+        hits = [r["hits_per_agent"] if r["hits_per_agent"] != "" else np.nan for r in table]
+        rho_hits = evidence.rank_correlation(gate, hits, 200)
+        assert rho_hits.point == pytest.approx(-1.0) and reward.point > 0.5
+        assert float(row["spearman_reward"]) == pytest.approx(reward.point)
+        assert (float(row["reward_ci_low"]), float(row["reward_ci_high"])) == pytest.approx(
+            (reward.low, reward.high)
+        )
+        assert float(row["spearman_hits"]) == pytest.approx(rho_hits.point)
+        assert (row["candidates"], row["episodes"]) == (str(len(table)), "16")
+        assert f"| max_reward s{seed} | predator | {len(table)} | 16 | {reward} | {rho_hits} |" in summary
 
 
 @pytest.mark.slow

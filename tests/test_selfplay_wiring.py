@@ -135,6 +135,7 @@ def test_the_evaluation_reward_gates_every_gate_every_iterations(make_cfg, tmp_p
     assert sorted({e["iteration"] for e in decisions}) == [1, 2, 4], decisions
     # whole evaluation episodes: a number every time
     assert all(isinstance(e["reward"], float) for e in decisions)
+    assert not (tmp_path / "candidates").exists(), "selfplay.keep_candidates is off by default"
     with (tmp_path / "metrics.csv").open() as f:
         rows = list(csv.DictReader(f))
     # the snapshot's agents are counted apart from the current policy's

@@ -15,8 +15,12 @@ total_env_steps: 140000
 # menagerie of 10 spans 40,000 env steps. The gate scores each candidate by 16 seeded evaluation episodes:
 # benchmarks/bench_gate_accuracy.py found the 100-episode window (50 iterations here) judging the last 50
 # iterations' trend rather than the candidate, and 16 episodes the most accurate per env step (README).
+# Every gated candidate is kept, with the prey it was evaluated against (about 0.5 MB each, see
+# docs/usage.md), for `python -m marl_sp.evaluate candidates`: the gate's scores against an independent
+# evaluation (make reproduce runs it for the max-reward runs).
 selfplay:
   gate_every: 4
+  keep_candidates: true
   reward:
     _target_: marl_sp.selfplay.EvaluationReward
     episodes: 16

@@ -9,3 +9,4 @@ groups: [predator]
 size: 10
 reward_window: 1            # iterations of the candidate's own reward averaged for the gate
 gate_every: 1               # iterations between the gate's decisions
+keep_candidates: false      # keep every gated candidate's match in the run dir (candidates/)

@@ -4,7 +4,7 @@
 
 from marl_sp.selfplay.actor import SelfPlayActor
 from marl_sp.selfplay.gates import FIFOGate, Gate, MaxRewardGate, RewardMarginGate
-from marl_sp.selfplay.menagerie import Menagerie, Snapshot
+from marl_sp.selfplay.menagerie import CandidateArchive, Menagerie, Snapshot
 from marl_sp.selfplay.rewards import BatchReward, EvaluationReward, GateReward, SmoothedReward, WindowReward
 from marl_sp.selfplay.roles import FrozenRole, Opponents, Restart, Role, Teammates
 from marl_sp.selfplay.samplers import (
@@ -19,6 +19,7 @@ from marl_sp.selfplay.selfplay import SelfPlay, SelfPlaySettings, collection_pol
 
 __all__ = [
     "BatchReward",
+    "CandidateArchive",
     "EvaluationReward",
     "GateReward",
     "SmoothedReward",

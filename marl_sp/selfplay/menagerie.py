@@ -8,6 +8,9 @@ On disk each snapshot's parameters live in their own folder in tensordict's memm
 (through ``marl_sp.run.atomic_path``) and read back as tensors only (``marl_sp.run.read_tensors``: a folder
 is data, never unpickled); which snapshots are members is part of the trainer's checkpoint
 (``state_dict``), so a resumed run has exactly the menagerie it had at its last checkpoint.
+
+``CandidateArchive`` keeps every candidate the gate judged (``selfplay.keep_candidates``), with the policies
+it played against, in the same format, so that they can be evaluated again after the run.
 """
 
 from __future__ import annotations
@@ -146,4 +149,42 @@ class Menagerie:
         for folder in self.directory.glob("snapshot_*"):
             name = folder.name.removesuffix(".tmp")  # .tmp: left by older versions of this code
             if folder.name.endswith(".tmp") or int(name.split("_")[1]) not in wanted:
+                delete(folder, self.run_dir)
+
+
+class CandidateArchive:
+    """Every gated candidate's match: a folder per candidate (named by its snapshot id) holding one
+    tensordict of parameters per group, the candidate's under its own group and the other groups' current
+    policies (what the gate's evaluation plays it against) under theirs; written once through
+    ``marl_sp.run.atomic_path`` in ``directory``, which lies in the run dir ``run_dir``, and read back as
+    tensors only (``marl_sp.run.read_tensors``), shape-checked against the models'.
+    """
+
+    def __init__(self, directory: str | os.PathLike, run_dir: str | os.PathLike | None = None) -> None:
+        self.directory = Path(directory)
+        self.run_dir = run_dir if run_dir is not None else self.directory
+
+    def folder(self, snapshot_id: int) -> Path:
+        return self.directory / f"candidate_{snapshot_id:06d}"
+
+    def keep(self, snapshot_id: int, policies: dict[str, nn.Module]) -> None:
+        """Write the parameters of ``policies`` (group -> module) as the match of candidate ``snapshot_id``;
+        a folder of that id (left by a run killed after its checkpoint) is replaced."""
+        params = TensorDict({g: TensorDict.from_module(m).detach().clone() for g, m in policies.items()})
+        with atomic_path(self.folder(snapshot_id), self.run_dir) as tmp:
+            params.memmap(tmp)
+
+    def read(self, snapshot_id: int, like: TensorDictBase) -> TensorDictBase:
+        """Candidate ``snapshot_id``'s match, checked field by field against ``like`` (group -> the
+        parameters of that group's model)."""
+        return read_tensors(self.folder(snapshot_id), like=like, root=self.run_dir)
+
+    def drop_from(self, snapshot_id: int) -> None:
+        """Delete the folders of candidates ``snapshot_id`` and later: taken after the checkpoint a run
+        resumes from (the resumed run takes those ids again), or by a run killed before its first."""
+        if not inside(self.run_dir, self.directory).exists():
+            return
+        for folder in self.directory.glob("candidate_*"):
+            number = folder.name.removeprefix("candidate_")
+            if not number.isdigit() or int(number) >= snapshot_id:
                 delete(folder, self.run_dir)

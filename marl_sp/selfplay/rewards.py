@@ -174,8 +174,15 @@ class EvaluationReward(GateReward):
         if context.make_env is None or context.task is None:
             raise ValueError("selfplay/reward=evaluation needs an env factory and the task (train.py's)")
 
-    @torch.no_grad()
     def score(self, candidate: nn.Module, seed: int | None = None) -> float:
+        values = [r[f"{self.context.group}/reward_per_agent"] for r in self.records(candidate, seed)]
+        return sum(values) / len(values) if values else math.nan
+
+    @torch.no_grad()
+    def records(self, candidate: nn.Module, seed: int | None = None) -> list[dict[str, float]]:
+        """The episode records (``EpisodeStats``) of the ``episodes`` that ``score`` averages: torch and
+        the worlds seeded with ``seed`` (default: ``self.seed``; world i gets the i-th seed of the env's
+        chain from it, ``marl_sp.evaluate.world_seeds``), each world playing whole episodes from there."""
         from marl_sp.evaluate import play
 
         context = self.context
@@ -187,8 +194,7 @@ class EvaluationReward(GateReward):
             torch.manual_seed(seed)
             self.env.set_seed(seed)
             records = play(self.env, policies, context.task, math.ceil(self.episodes / self.worlds))
-        values = [r[f"{context.group}/reward_per_agent"] for r in records[: self.episodes]]
-        return sum(values) / len(values) if values else math.nan
+        return records[: self.episodes]
 
 
 def reward_node(value: Any) -> Any:

@@ -5,7 +5,8 @@ Per iteration, around the usual collect-and-update step of that group:
 1. the batch is collected with the current policy and, per ``role``, the sampled past policy;
 2. every ``gate_every`` iterations the gate considers the policy that collected it (its parameters before
    the update), carrying the reward ``selfplay.reward`` reads for it (``rewards.py``: its batch, the
-   smoothed episode reward of the group, or seeded evaluation episodes);
+   smoothed episode reward of the group, or seeded evaluation episodes); with ``keep_candidates`` the
+   candidate and the policies it played against are kept (``CandidateArchive``), admitted or not;
 3. the group learns from the transitions of its current policy only;
 4. every ``resample_every`` iterations the sampler draws the past policy for the next ones.
 
@@ -33,7 +34,7 @@ from marl_sp.ppo import GroupPolicy, current_policy_steps
 from marl_sp.run import RunDir, append_jsonl
 from marl_sp.selfplay.actor import SelfPlayActor
 from marl_sp.selfplay.gates import Gate
-from marl_sp.selfplay.menagerie import Menagerie, Snapshot
+from marl_sp.selfplay.menagerie import CandidateArchive, Menagerie, Snapshot
 from marl_sp.selfplay.rewards import BatchReward, GateReward, RewardContext, reward_node
 from marl_sp.selfplay.roles import Role
 from marl_sp.selfplay.samplers import Sampler
@@ -62,7 +63,10 @@ class SelfPlay:
         gate_every: int = 1,
         seed: int = 0,
         run_dir: str | Path | None = None,
+        candidates: CandidateArchive | None = None,
     ) -> None:
+        """``candidates``: where every gated candidate is kept (``selfplay.keep_candidates``); None keeps
+        none."""
         role.check_group(group, n_agents, num_envs)
         self.group, self.actor, self.gate, self.sampler, self.role = group, actor, gate, sampler, role
         self.menagerie = Menagerie(size, directory, run_dir, template=TensorDict.from_module(actor.current))
@@ -76,12 +80,14 @@ class SelfPlay:
         self.generator = torch.Generator().manual_seed(seed)
         self.sampled: Snapshot | None = None
         self.restarted_from: int | None = None  # set while the current policy is exactly a member
+        self.candidates = candidates
 
     # ------------------------------------------------------------------ the loop's hooks
     def start(self, iteration: int) -> None:
         """Algorithm 1, line 1: the menagerie starts with the initial policy (reward not yet known)."""
         first = self.menagerie.snapshot(self.actor.current, iteration, math.nan)
         self.menagerie.add(first)
+        self._drop_void_candidates()
         self._log(iteration, "admit", first, math.nan)
         # The first batch is collected by exactly these parameters: it scores this member rather than
         # admitting a second copy of it (which naive sampling would then draw twice as often).
@@ -108,6 +114,10 @@ class SelfPlay:
         elif iteration % self.gate_every == 0:
             smoothed = self.reward.score(self.actor.current)
             candidate = self.menagerie.snapshot(self.actor.current, iteration, smoothed)
+            if self.candidates is not None:  # its match: the policies the gate's evaluation played
+                self.candidates.keep(
+                    candidate.id, {**self.reward.context.policies, self.group: self.actor.current}
+                )
             for event, snapshot in self.gate.curate(self.menagerie, candidate):
                 # an eviction happens before its admission: log the members as they stood then
                 before_admit = [m for m in self.menagerie.summary() if m["id"] != candidate.id]
@@ -185,6 +195,7 @@ class SelfPlay:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         sampled = state["sampled"]
         self.menagerie.load_state_dict(state["menagerie"], keep={sampled["id"]} if sampled else None)
+        self._drop_void_candidates()
         self.sampled = None
         if sampled is not None:
             members = {m.id: m for m in self.menagerie}
@@ -197,6 +208,11 @@ class SelfPlay:
         # a checkpoint from before selfplay.reward: its batch rewards were the gate's
         self.reward.load_state_dict(state.get("gate_reward", {"rewards": state["rewards"]}))
         self.generator.set_state(state["generator"])
+
+    def _drop_void_candidates(self) -> None:
+        """Candidates kept by a run killed after the checkpoint it starts from: their ids come again."""
+        if self.candidates is not None:
+            self.candidates.drop_from(self.menagerie.next_id)
 
     def kept_snapshots(self) -> set[int]:
         """Snapshot folders to keep besides the members': the draw that is playing."""
@@ -215,6 +231,7 @@ class SelfPlaySettings:
     size: int | None = None  # the menagerie's capacity
     reward_window: int = 1  # iterations of the candidate's own reward averaged by selfplay/reward=batch
     gate_every: int = 1  # iterations between the gate's decisions
+    keep_candidates: bool = False  # keep every gated candidate's match in the run dir (CandidateArchive)
     reward: dict | str | None = None  # what the gate reads as the candidate's reward (rewards.py)
     gate: dict | None = None
     sampler: dict | None = None
@@ -237,6 +254,8 @@ class SelfPlaySettings:
             value = getattr(self, key)
             if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
                 raise ValueError(f"selfplay.{key}={value!r}: must be an integer >= 1")
+        if not isinstance(self.keep_candidates, bool):
+            raise ValueError(f"selfplay.keep_candidates={self.keep_candidates!r}: must be true or false")
 
     @classmethod
     def from_config(cls, node: Mapping[str, Any]) -> SelfPlaySettings:
@@ -316,6 +335,9 @@ def make_selfplay(
             gate_every=settings.gate_every,
             seed=seed + 1000 * (i + 1),
             run_dir=run_dir,
+            candidates=CandidateArchive(RunDir(run_dir).kept_candidates(group), run_dir)
+            if settings.keep_candidates
+            else None,
         )
     return out
 
