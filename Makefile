@@ -113,9 +113,14 @@ rllib: install  ## ppo_rllib on map 45 for 40k env steps, baseline (SELFPLAY=max
 # again after a kill: it finishes the stopped jobs and skips the complete ones (and the runs whose
 # candidates.csv is complete). `make publish` then ships its runs' logs into docs/results/runs and rebuilds
 # docs/results.
+# $(call candidates,SWEEP): the kept candidates of SWEEP's max-reward runs evaluated again (candidates.csv),
+# two runs at a time, one thread each; a run whose candidates.csv is complete is skipped.
+candidates = printf '%s\n' $(1)/*selfplay=max_reward* | \
+	xargs -d '\n' -P 2 -n 1 env OMP_NUM_THREADS=1 $(PY) -m marl_sp.evaluate candidates
+
 reproduce: install  ## the paper's comparison at CPU scale, into outputs/cpu_repro (make publish: into docs/results)
 	$(PY) -m marl_sp.train -m experiment=cpu_repro hydra.sweep.dir=$(REPRO_DIR)
-	$(PY) -m marl_sp.evaluate candidates $(REPRO_DIR)/*selfplay=max_reward*
+	$(call candidates,$(REPRO_DIR))
 	$(PY) -m marl_sp.report $(REPRO_DIR) --out $(REPRO_DIR)/report
 	$(PY) -m marl_sp.evaluate $(REPRO_DIR) --episodes 2 --out $(REPRO_DIR)/evaluation \
 		--gif "$(REPRO_DIR)/experiment=cpu_repro,seed=0,selfplay=max_reward"
@@ -139,7 +144,7 @@ report: install  ## rebuild every table, CSV and figure of docs/results from its
 # skips the complete ones.
 size-study: install  ## max-reward at menagerie sizes 1, 3, 10, 30 x 5 seeds, into outputs/size_study (make publish-size: into docs/results/size)
 	$(PY) -m marl_sp.train -m experiment=size_study hydra.sweep.dir=$(SIZE_DIR)
-	$(PY) -m marl_sp.evaluate candidates $(SIZE_DIR)
+	$(call candidates,$(SIZE_DIR))
 	$(PY) -m marl_sp.report $(SIZE_DIR) --out $(SIZE_DIR)/report
 	@echo "results: $(SIZE_DIR)/report; make publish-size ships them into docs/results/size"
 

@@ -467,8 +467,10 @@ def candidates_main(argv: list[str] | None = None) -> list[Path]:
         description="Evaluate every candidate the gate judged again, in episodes disjoint from the gate's",
     )
     parser.add_argument("runs", nargs="+", help="run dirs, or sweep dirs to search for runs")
-    parser.add_argument("--episodes", type=int, default=None, help="per candidate (default: the gate's)")
-    parser.add_argument("--worlds", type=int, default=None, help="played at once (default: the gate's)")
+    parser.add_argument(
+        "--episodes", type=_positive, default=None, help="per candidate (default: the gate's)"
+    )
+    parser.add_argument("--worlds", type=_positive, default=None, help="played at once (default: the gate's)")
     parser.add_argument("--seed", type=int, default=None, help="default: the chain's seeds after the gate's")
     args = parser.parse_args(argv)
     runs = [r for r in usable_runs(find_runs(args.runs)) if r.scheme != "none"]
@@ -485,13 +487,16 @@ def candidates_main(argv: list[str] | None = None) -> list[Path]:
     written = []
     for run in kept:
         run_dir = RunDir(run.path)
-        evaluation = independent_evaluation(run.config, args.episodes, args.worlds, args.seed)
+        try:
+            evaluation = independent_evaluation(run.config, args.episodes, args.worlds, args.seed)
+        except ValueError as err:  # a --seed of the gate's
+            parser.error(str(err))
         planned = [(c["group"], c["id"], evaluation.episodes, evaluation.seed) for c in gated_candidates(run)]
         done = read_candidates(run_dir.candidates, run.path)
         if [(r["group"], r["id"], r["episodes"], r["seed"]) for r in done] == planned:
             print(f"complete, skipped: {run_dir.candidates}", file=sys.stderr)
             continue
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         try:
             with run_dir.writing():  # no training run resumes here meanwhile
                 rows = evaluate_candidates(run, evaluation)
@@ -501,11 +506,21 @@ def candidates_main(argv: list[str] | None = None) -> list[Path]:
             print(f"warning: {err}; left out", file=sys.stderr)
             continue
         steps = sum(r["episodes"] for r in rows) * (run.config["env"].get("max_cycles") or 0)
-        seconds = time.perf_counter() - start
-        print(f"{run.name}: {len(rows)} candidates, {steps:,} env steps, {seconds:.0f} s", file=sys.stderr)
+        seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
+        print(
+            f"{run.name}: {len(rows)} candidates, {steps:,} env steps, {seconds:.0f} s ({cpu:.0f} s CPU)",
+            file=sys.stderr,
+        )
         print(run_dir.candidates)
         written.append(run_dir.candidates)
     return written
+
+
+def _positive(text: str) -> int:
+    """An argparse type: an integer >= 1."""
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be an integer >= 1")
+    return int(text)
 
 
 def _cell(value):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 from pathlib import Path
 
@@ -169,6 +170,21 @@ def test_the_independent_seeds_continue_the_envs_chain_past_the_gates(kept):
         ValueError, match=rf"--seed {gates_second_world}: its worlds' seeds .* are the gate's"
     ):
         independent_evaluation(config, seed=gates_second_world)
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--episodes", "0"], r"argument --episodes: '0': must be an integer >= 1"),
+        (["--seed", "1234"], r"--seed 1234: its worlds' seeds \[1234, \d+\] are the gate's"),
+    ],
+)
+def test_bad_flags_are_one_line_naming_the_value(kept, flags, message, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        candidates_main([str(kept), *flags])
+    assert exit_.value.code == 2
+    assert re.search(message, capsys.readouterr().err)
+    assert not (kept / "candidates.csv").exists()
 
 
 def test_a_run_without_its_candidates_is_refused_naming_what_is_missing(kept, tmp_path):

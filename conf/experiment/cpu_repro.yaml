@@ -15,9 +15,9 @@ total_env_steps: 140000
 # menagerie of 10 spans 40,000 env steps. The gate scores each candidate by 16 seeded evaluation episodes:
 # benchmarks/bench_gate_accuracy.py found the 100-episode window (50 iterations here) judging the last 50
 # iterations' trend rather than the candidate, and 16 episodes the most accurate per env step (README).
-# Every gated candidate is kept, with the prey it was evaluated against (about 0.5 MB each, see
+# Every gated candidate is kept, with the prey it was evaluated against (1.55 MB each, 54 MB a self-play run;
 # docs/usage.md), for `python -m marl_sp.evaluate candidates`: the gate's scores against an independent
-# evaluation (make reproduce runs it for the max-reward runs).
+# evaluation (make reproduce runs it for the max-reward runs: 280,000 env steps a run, about 5 CPU minutes).
 selfplay:
   gate_every: 4
   keep_candidates: true
