@@ -44,6 +44,14 @@ def kept(tmp_path_factory) -> Path:
     return run_dir
 
 
+@pytest.mark.parametrize(
+    "overrides, keeps",
+    [(["selfplay=max_reward"], False), (["experiment=cpu_repro"], True), (["experiment=size_study"], True)],
+)
+def test_the_studies_keep_their_candidates_and_the_schemes_do_not_by_default(make_cfg, overrides, keeps):
+    assert make_cfg(*overrides).selfplay.keep_candidates is keeps
+
+
 def gated(run_dir: Path) -> list[dict]:
     events = [json.loads(line) for line in (run_dir / "menagerie.jsonl").read_text().splitlines()]
     return [e for e in events if e["event"] in ("admit", "reject") and e["iteration"] > 0]

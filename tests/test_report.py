@@ -594,8 +594,9 @@ def write_candidates(job: Path, seed: int) -> list[dict[str, float]]:
 
 
 def test_the_report_rebuilds_byte_for_byte_from_shipped_runs(tmp_path: Path) -> None:
-    """``ship_runs`` keeps what the report reads (rows, gate events, status and config) and nothing else;
-    the tables rebuilt from the shipped copy are the sweep's own, byte for byte."""
+    """``ship_runs`` keeps what the report reads (rows, gate events, the candidates' independent evaluation,
+    status and config) and nothing else; the tables rebuilt from the shipped copy are the sweep's own, byte
+    for byte."""
     from marl_sp.run import ship_runs
 
     sweep = claims_sweep(tmp_path / "sweep", PAPER, seeds=5)
