@@ -25,6 +25,7 @@ from marl_sp.run import (
     RunDir,
     RunDirError,
     atomic_path,
+    read_candidates,
     read_config,
     read_csv,
     read_events,
@@ -132,6 +133,7 @@ def read_run(path: Path) -> Run:
     except ValueError as err:
         raise RunDirError(f"{source}: {err}") from None
     read_events(run_dir.menagerie_log, path)  # report reads them: a malformed log leaves the run out
+    read_candidates(run_dir.candidates, path)  # and these
     done = int(columns["iteration"][-1]) if len(columns.get("iteration", [])) else 0
     planned = status.get("iterations") or _planned(config)
     state = status.get("state")
@@ -234,9 +236,10 @@ def usable_runs(runs: list[Run], include_incomplete: bool = False) -> list[Run]:
     return keep
 
 
-#: What a shipped run holds: everything the report reads (its rows, its gate's events, its status and
-#: configuration), a few hundred KB a run; checkpoints and snapshots stay behind.
-SHIPPED = ("metrics.csv", "menagerie.jsonl", "run.json")
+#: What a shipped run holds: everything the report reads (its rows, its gate's events, the independent
+#: evaluation of its candidates, its status and configuration), a few hundred KB a run; checkpoints,
+#: snapshots and kept candidates stay behind.
+SHIPPED = ("metrics.csv", "menagerie.jsonl", "candidates.csv", "run.json")
 
 
 def ship_runs(sweep_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Path]:

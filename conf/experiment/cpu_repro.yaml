@@ -18,9 +18,13 @@ total_env_steps: 140000
 # Two extra worlds (10 in all) give it the baseline's 25,000 transitions and SGD steps an iteration; the prey
 # learn from the first 8 worlds only. The extra worlds' 250 env steps an iteration are self-play's overhead
 # (extra_env_steps), like the gate's evaluation episodes.
+# Every gated candidate is kept, with the prey it was evaluated against (1.55 MB each, 54 MB a self-play run;
+# docs/usage.md), for `python -m marl_sp.evaluate candidates`: the gate's scores against an independent
+# evaluation (make reproduce runs it for the max-reward runs: 280,000 env steps a run, about 5 CPU minutes).
 selfplay:
   equal_learning: true
   gate_every: 4
+  keep_candidates: true
   reward:
     _target_: marl_sp.selfplay.EvaluationReward
     episodes: 16
