@@ -130,7 +130,7 @@ reproduce: install  ## the paper's comparison at CPU scale, into outputs/cpu_rep
 
 # $(call ship,SWEEP,DOCS): copy a sweep's run logs (what the report reads) into DOCS/runs;
 # $(call rebuild,DOCS): rebuild DOCS's tables, CSVs and figures from DOCS/runs alone.
-ship = $(PY) -c "from marl_sp.run import ship_runs; ship_runs('$(1)', '$(2)/runs')"
+ship = $(PY) -c "from marl_sp.runs import ship_runs; ship_runs('$(1)', '$(2)/runs')"
 rebuild = $(PY) -m marl_sp.report $(1)/runs --out $(1)
 
 publish: install  ## ship $(REPRO_DIR)'s run logs into docs/results/runs, its cross-play into docs/results/evaluation; make report

@@ -17,7 +17,8 @@ from tensordict import TensorDict
 
 from marl_sp import CONF_DIR, evidence
 from marl_sp.evaluate import candidates_main, evaluate_candidates, independent_evaluation, world_seeds
-from marl_sp.run import CANDIDATE_FIELDS, RunDir, RunDirError, find_runs, read_candidates, read_tensors
+from marl_sp.run import CANDIDATE_FIELDS, RunDir, RunDirError, read_candidates, read_tensors
+from marl_sp.runs import find_runs
 from marl_sp.selfplay import CandidateArchive, EvaluationReward
 
 GATE = {"episodes": 2, "worlds": 2, "seed": 1234}
