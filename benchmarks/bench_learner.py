@@ -1,8 +1,9 @@
 """Learner speed on the paper's map, as ratios to a bare-PyTorch PPO step run in the same process.
 
-    python benchmarks/bench_learner.py [--device cpu] [--seconds 2] [--out benchmarks/results/learner.json]
+    python benchmarks/bench_learner.py [--device cpu] [--seconds 2] [--sizes 128 1024 4096] [--no-iteration]
+        [--out benchmarks/results/learner.json]
 
-(1) SGD samples/s at minibatch 128, 1,024 and 4,096 on one collected ``ppo_fast`` batch of map 45:
+(1) SGD samples/s at each minibatch of ``--sizes`` on one collected ``ppo_fast`` batch of map 45:
     - ``bare``: a plain PyTorch PPO step (clipped surrogate, entropy, value loss, grad clip, fused Adam)
       on the same tensors with the same network shapes: the reference, and the machine's limit;
     - ``bare_side_by_side``: bare steps of both groups at once, a single-threaded process each: the
@@ -11,12 +12,14 @@
     - ``update``: both groups' whole update as training runs it (GAE, then one epoch over the batch),
       one after another and side by side (``parallel_updates``); ``apart`` without joint gradient
       clipping (as ``ppo_rllib``), so that each group's actor and critic descend in different workers.
-    Every figure is printed as a ratio to ``bare`` at its minibatch and to the best large-minibatch
-    (4,096) rate, the machine's limit.
-(2) One ``ppo_rllib`` iteration (the paper's Table 1: 4,000 env steps = 300k agent transitions, 30 epochs
-    of minibatch 128): collection measured whole, the update from its 1- and 2-epoch times (+28 epochs);
-    with this code, and with the previous code's path in the same process (TorchRL's full
-    ``ClipPPOLoss.forward``, minibatches gathered by index, groups one after another).
+    Every figure is printed as a ratio to ``bare`` at its minibatch and to the best rate at the largest
+    minibatch (4,096 by default), the machine's limit; then, per minibatch, the side-by-side updates' rate
+    as a ratio to one after another's (what ``parallel_updates=auto``'s rule is chosen from).
+(2) (Skipped with ``--no-iteration``.) One ``ppo_rllib`` iteration (the paper's Table 1: 4,000 env
+    steps = 300k agent transitions, 30 epochs of minibatch 128): collection measured whole, the update
+    from its 1- and 2-epoch times (+28 epochs); with this code, and with the previous code's path in the
+    same process (TorchRL's full ``ClipPPOLoss.forward``, minibatches gathered by index, groups one after
+    another).
 """
 
 from __future__ import annotations
@@ -33,8 +36,6 @@ from torch import nn
 
 from marl_sp.ppo import PARTS
 from marl_sp.updates import update_groups
-
-SIZES = (128, 1024, 4096)
 
 
 def sync(device: str) -> None:
@@ -136,7 +137,7 @@ def bare_side_by_side(steppers: list[BarePPO], size: int, seconds: float) -> flo
     return calls * size / seconds
 
 
-def bench_sgd(device: str, seconds: float) -> dict:
+def bench_sgd(device: str, seconds: float, sizes: list[int]) -> dict:
     _, algo, learners, collector = pursuit_learners("ppo_fast", device, frames=1000)
     batch = next(iter(collector))
     collector.shutdown()
@@ -153,7 +154,7 @@ def bench_sgd(device: str, seconds: float) -> dict:
     bare = bares[0]
     modes = ("update_sequential", "update_parallel", "update_parallel_apart")
     out: dict = {k: {} for k in ("bare", "bare_side_by_side", "step", *modes)}
-    for size in SIZES:
+    for size in sizes:
         out["bare"][size] = rate(lambda s=size: bare.step(s), size, seconds, device)
         if torch.device(device).type == "cpu":
             out["bare_side_by_side"][size] = bare_side_by_side(bares, size, seconds)
@@ -295,28 +296,43 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--seconds", type=float, default=2.0, help="time per SGD-rate measurement")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[128, 1024, 4096], help="SGD minibatches")
+    parser.add_argument("--no-iteration", action="store_true", help="skip (2), the ppo_rllib iteration")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/learner.json"))
     args = parser.parse_args()
     torch.manual_seed(0)
-    sgd = bench_sgd(args.device, args.seconds)
-    rllib = bench_ppo_rllib_iteration(args.device)
-    limit = max(rates[4096] for rates in sgd.values() if 4096 in rates)
+    sgd = bench_sgd(args.device, args.seconds, args.sizes)
+    largest = max(args.sizes)
+    limit = max(rates[largest] for rates in sgd.values() if largest in rates)
     results = {"device": args.device, "torch_threads": torch.get_num_threads(), "sgd": sgd, "limit": limit}
-    results["ppo_rllib"] = rllib
     threads = torch.get_num_threads()
     print(f"\nLearner, Adversarial Pursuit map 45, device {args.device}, {threads} torch threads")
-    print("SGD samples/s; x bare: to bare PyTorch at the same minibatch; x limit: to the best 4,096 rate\n")
+    print("SGD samples/s; x bare: to bare PyTorch at the same minibatch;", end=" ")
+    print(f"x limit: to the best {largest:,} rate\n")
     print("| path | minibatch | samples/s | x bare | x limit |\n|---|---:|---:|---:|---:|")
     for path, rates in sgd.items():
         for size, value in rates.items():
             ratio = value / sgd["bare"][size]
             print(f"| {path} | {size:,} | {value:,.0f} | {ratio:.2f} | {value / limit:.2f} |")
-    prev, now = rllib["previous"], rllib["now"]
-    print(f"\nOne ppo_rllib iteration: collect {rllib['collect_s']:.1f} s, GAE {rllib['prepare_s']:.1f} s")
-    print("| code | s per epoch | update s (30 epochs) | iteration s |\n|---|---:|---:|---:|")
-    for name, r in (("previous", prev), ("now", now)):
-        print(f"| {name} | {r['epoch_s']:,.1f} | {r['update_s']:,.0f} | {r['iteration_s']:,.0f} |")
-    print(f"speed-up x{rllib['speedup']:.2f}")
+    if sgd["update_parallel"]:  # not on CUDA
+        print("\nSide by side, x one after another (update_parallel(_apart) / update_sequential)\n")
+        print("| minibatch | whole groups | actor and critic apart |\n|---:|---:|---:|")
+        for size, sequential in sgd["update_sequential"].items():
+            whole, apart = (
+                sgd["update_parallel"][size] / sequential,
+                sgd["update_parallel_apart"][size] / sequential,
+            )
+            print(f"| {size:,} | {whole:.2f} | {apart:.2f} |")
+    if not args.no_iteration:
+        rllib = results["ppo_rllib"] = bench_ppo_rllib_iteration(args.device)
+        prev, now = rllib["previous"], rllib["now"]
+        print(
+            f"\nOne ppo_rllib iteration: collect {rllib['collect_s']:.1f} s, GAE {rllib['prepare_s']:.1f} s"
+        )
+        print("| code | s per epoch | update s (30 epochs) | iteration s |\n|---|---:|---:|---:|")
+        for name, r in (("previous", prev), ("now", now)):
+            print(f"| {name} | {r['epoch_s']:,.1f} | {r['update_s']:,.0f} | {r['iteration_s']:,.0f} |")
+        print(f"speed-up x{rllib['speedup']:.2f}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2, default=str))
     print(f"\nwritten to {args.out}")
