@@ -16,7 +16,8 @@ resume: null                # a run dir: continue its last checkpoint there
 checkpoint_every: 5         # iterations between checkpoints (and one at the end)
 progress: true              # the progress bar
 torch_threads: null         # torch intra-op threads (null: torch's default)
-parallel_updates: auto      # the groups' PPO updates side by side in forked processes (auto: on a CPU)
+parallel_updates: auto      # the groups' PPO updates side by side in forked processes (auto: on a CPU with
+                            # 2+ torch threads at algo.minibatch_size <= 128, where it pays: docs/speed.md)
 metrics_smoothing_episodes: 100  # episode statistics: moving mean over the last N episodes (RLlib's)
 collector:
   num_workers: 1            # processes stepping the worlds (TorchRL's MultiSyncCollector when > 1)

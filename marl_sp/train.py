@@ -182,7 +182,7 @@ def _train(
     }
     parallel = cfg.get("parallel_updates", "auto")
     if parallel == "auto":
-        parallel = parallel_by_default(cfg.device, len(train_groups))
+        parallel = parallel_by_default(cfg.device, len(train_groups), algo)
     bar = tqdm(total=iterations, initial=counters["iteration"], desc="train", disable=not cfg.progress)
     row: dict = {}
     batches = iter(collector)

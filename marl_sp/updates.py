@@ -32,16 +32,30 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 
-from marl_sp.ppo import PARTS, GroupLearner
+from marl_sp.ppo import PARTS, GroupLearner, PPOSettings
 
 #: Errors of a forked update raised again here as themselves (the rest as RuntimeError).
 ERRORS = {e.__name__: e for e in (FloatingPointError, ValueError, RuntimeError, KeyboardInterrupt)}
 
 
-def parallel_by_default(device: str, groups: int) -> bool:
-    """``parallel_updates=auto``: side by side on a CPU, when torch may use more than one thread (a run
-    given ``torch_threads=1``, e.g. one of several jobs sharing the machine, keeps to its one core)."""
-    return torch.device(device).type == "cpu" and groups > 0 and torch.get_num_threads() >= 2
+#: The largest minibatch at which side by side measurably pays (docs/speed.md, "Side by side or one after
+#: another"): on 2 quiet cores an update ran 1.21x as fast side by side at minibatch 128 (actor and critic
+#: apart), 0.92x at 1,024; ppo_fast (2,048) trained at 0.92x, ppo_rllib (128) at 1.05x-1.48x.
+SIDE_BY_SIDE_MAX_MINIBATCH = 128
+
+
+def parallel_by_default(device: str, groups: int, algo: PPOSettings) -> bool:
+    """``parallel_updates=auto``: side by side on a CPU when torch may use more than one thread and the
+    minibatch is at most ``SIDE_BY_SIDE_MAX_MINIBATCH`` (a small step is too short to split across threads,
+    so two streams beat one; a large one already uses both, and the fork's fixed costs make it slower).
+    One after another otherwise: on CUDA (which cannot be forked) and with ``torch_threads=1`` (e.g. one of
+    several jobs sharing the machine, which keeps to its one core)."""
+    return (
+        torch.device(device).type == "cpu"
+        and groups > 0
+        and torch.get_num_threads() >= 2
+        and algo.minibatch_size <= SIDE_BY_SIDE_MAX_MINIBATCH
+    )
 
 
 @dataclass(frozen=True)

@@ -214,13 +214,21 @@ def test_parallel_updates_true_is_refused_on_cuda_and_a_bad_value_named(make_cfg
 
     with pytest.raises(ValueError, match="parallel_updates='sometimes': choices are auto, true, false"):
         RunSettings(parallel_updates="sometimes")
+
+
+def test_auto_updates_side_by_side_only_on_a_multithreaded_cpu_at_a_small_minibatch():
+    rllib = PPOSettings(minibatch_size=128, max_grad_norm=None)  # ppo_rllib's minibatch
+    fast = PPOSettings(minibatch_size=2048)  # ppo_fast's: one stream already keeps both cores busy
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
-        assert parallel_by_default("cpu", 2) and parallel_by_default("cpu", 1), "a group's parts split too"
-        assert not parallel_by_default("cuda", 2)
+        assert parallel_by_default("cpu", 2, rllib) and parallel_by_default("cpu", 1, rllib), (
+            "parts split too"
+        )
+        assert not parallel_by_default("cpu", 2, fast)
+        assert not parallel_by_default("cuda", 2, rllib), "CUDA cannot be forked"
         torch.set_num_threads(1)
-        assert not parallel_by_default("cpu", 2), "torch_threads=1 keeps a run to its one core"
+        assert not parallel_by_default("cpu", 2, rllib), "torch_threads=1 keeps a run to its one core"
     finally:
         torch.set_num_threads(threads)
 
