@@ -111,20 +111,21 @@ rllib: install  ## ppo_rllib on map 45 for 40k env steps, baseline (SELFPLAY=max
 	$(PY) -m marl_sp.report $(RLLIB_DIR) --out $(RLLIB_DIR)/report
 
 # The paper's comparison at CPU scale, the max-reward runs' candidates evaluated again (candidates.csv), its
-# report and cross-play, into $(REPRO_DIR) (outputs/: a rerun never overwrites what docs/results ships); run
+# report and the cross-play of seeds 0-4 (15 runs: 30 would take 4x as long), into $(REPRO_DIR) (outputs/: a rerun never overwrites what docs/results ships); run
 # again after a kill: it finishes the stopped jobs and skips the complete ones (and the runs whose
 # candidates.csv is complete). `make publish` then ships its runs' logs into docs/results/runs and rebuilds
 # docs/results.
-# $(call candidates,SWEEP): the kept candidates of SWEEP's max-reward runs evaluated again (candidates.csv),
-# two runs at a time, one thread each; a run whose candidates.csv is complete is skipped.
+# $(call candidates,SWEEP): the kept candidates of SWEEP's max-reward runs evaluated again (candidates.csv) in 8
+# episodes each (half the gate's 16: the 5-hour budget), two runs at a time, one thread each; a run whose
+# candidates.csv is complete is skipped.
 candidates = printf '%s\n' $(1)/*selfplay=max_reward* | \
-	xargs -d '\n' -P 2 -n 1 env OMP_NUM_THREADS=1 $(PY) -m marl_sp.evaluate candidates
+	xargs -d '\n' -P 2 -n 1 env OMP_NUM_THREADS=1 $(PY) -m marl_sp.evaluate candidates --episodes 8
 
 reproduce: install  ## the paper's comparison at CPU scale, into outputs/cpu_repro (make publish: into docs/results)
 	$(PY) -m marl_sp.train -m experiment=cpu_repro hydra.sweep.dir=$(REPRO_DIR)
 	$(call candidates,$(REPRO_DIR))
 	$(PY) -m marl_sp.report $(REPRO_DIR) --out $(REPRO_DIR)/report
-	$(PY) -m marl_sp.evaluate $(REPRO_DIR) --episodes 2 --out $(REPRO_DIR)/evaluation \
+	$(PY) -m marl_sp.evaluate $(REPRO_DIR)/*,seed=[0-4],* --episodes 2 --out $(REPRO_DIR)/evaluation \
 		--gif "$(REPRO_DIR)/experiment=cpu_repro,seed=0,selfplay=max_reward"
 	@echo "results: $(REPRO_DIR)/report and $(REPRO_DIR)/evaluation; make publish ships them into docs/results"
 

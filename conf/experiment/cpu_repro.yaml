@@ -1,15 +1,16 @@
 # @package _global_
-# The paper's comparison at CPU scale (docs/results): map 45, ppo_fast, 10 seeds x 3 schemes, 140k env steps
+# The paper's comparison at CPU scale (docs/results): map 45, ppo_fast, 10 seeds x 3 schemes, 120k env steps
 # per run, self-play on the predators with the snapshot playing as teammates (the role pilot's choice,
-# docs/results/README.md). The budget is the role pilot's measured curve: the baseline's hits level off from
-# about 75k env steps and peak near 110k; max-reward's gate rejects its first candidate near 77k. Two runs at
-# a time, one core each; how long that takes (estimated): docs/speed.md, "How long things take".
+# docs/results/README.md). The budget: the role pilot's curves have the baseline's hits level off from about
+# 75k env steps and peak near 110k, and 120k is the most that keeps `make reproduce` within 5 hours on the
+# 2-core machine with the gate's evaluation episodes (140k would take about 5.6 h). Two runs at a time, one
+# core each; how long that takes (estimated): docs/speed.md, "How long things take".
 # python -m marl_sp.train -m experiment=cpu_repro   (or: make reproduce; run again after a kill to resume)
 defaults:
   - override /hydra/launcher: local
 env:
   map_size: 45
-total_env_steps: 140000
+total_env_steps: 120000
 # The paper's schedule: one candidate per 4,000 env steps (4 iterations of ppo_fast's 1,000), so that a
 # menagerie of 10 spans 40,000 env steps. The gate scores each candidate by 16 seeded evaluation episodes:
 # benchmarks/bench_gate_accuracy.py found the 100-episode window (50 iterations here) judging the last 50
