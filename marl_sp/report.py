@@ -315,6 +315,7 @@ GATE_FIELDS = (
     "evictions",
     "first_reject_iteration",
     "first_reject_env_steps",
+    "admits_after_first_reject",
     "sampled_age_iterations",
     "sampled_age_env_steps",
 )
@@ -344,7 +345,8 @@ def _steps_at(run: Run, iteration: int) -> float:
 
 def gate_rows(runs: list[Run]) -> list[dict[str, Any]]:
     """The rows of gate.csv: per self-play run and self-play group, what the gate did with the candidates
-    (the policy after each update): admitted, rejected, and the members it evicted. The initial policy,
+    (the policy after each update): admitted, rejected, the members it evicted, and how many it admitted
+    after its first reject (0: the menagerie froze at that reject). The initial policy,
     admitted at iteration 0 before any gate, counts in neither ``candidates`` nor ``admits``. The sampled
     member's age: ``evidence.sampled_age``, in iterations and in env steps."""
     rows = []
@@ -370,6 +372,9 @@ def gate_rows(runs: list[Run]) -> list[dict[str, Any]]:
                     "evictions": sum(e["event"] == "evict" for e in mine),
                     "first_reject_iteration": first,
                     "first_reject_env_steps": math.nan if first is None else _steps_at(run, first),
+                    "admits_after_first_reject": None
+                    if first is None
+                    else sum(e["event"] == "admit" and e["iteration"] > first for e in mine),
                     "sampled_age_iterations": age,
                     "sampled_age_env_steps": age * frames_per_batch(run),
                 }
@@ -988,8 +993,9 @@ def _gate_table(rows: list[dict[str, Any]]) -> list[str]:
         "Candidates: the policies after each update that the gate judged (the initial policy, admitted "
         "at iteration 0, is not one).",
         "",
-        "| run | group | candidates | admits | rejects | evictions | first reject (env steps) |",
-        "|---|---|---:|---:|---:|---:|---:|",
+        "| run | group | candidates | admits | rejects | evictions | first reject (env steps) "
+        "| admits after it |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         first = r["first_reject_env_steps"]
@@ -997,7 +1003,8 @@ def _gate_table(rows: list[dict[str, Any]]) -> list[str]:
         out.append(
             f"| {markdown_text(r['run'])} | {markdown_text(r['policy_group'])} | {r['candidates']} "
             f"| {r['admits']} | {r['rejects']} "
-            f"| {r['evictions']} | {first_text} |"
+            f"| {r['evictions']} | {first_text} "
+            f"| {'' if r['admits_after_first_reject'] is None else r['admits_after_first_reject']} |"
         )
     return out
 

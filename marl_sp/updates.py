@@ -144,7 +144,14 @@ def update_groups(
 
 
 #: The order of an update's stats, as one learner's ``update`` gives them.
-ORDER = ("explained_variance", "value_target_mean", "transitions", *GroupLearner.LOGGED, "kl_coeff", "sgd_steps")
+ORDER = (
+    "explained_variance",
+    "value_target_mean",
+    "transitions",
+    *GroupLearner.LOGGED,
+    "kl_coeff",
+    "sgd_steps",
+)
 
 
 def _in_order(stats: dict[str, float]) -> dict[str, float]:

@@ -434,6 +434,8 @@ def test_gate_csv_counts_match_the_menagerie_logs(tmp_path: Path) -> None:
         first = next(r["iteration"] for r in events if r["event"] == "reject")
         assert int(row["first_reject_iteration"]) == first
         assert float(row["first_reject_env_steps"]) == 1000 * first
+        later = sum(r["event"] == "admit" and r["iteration"] > first for r in events)
+        assert int(row["admits_after_first_reject"]) == later  # 0: the menagerie froze at its first reject
 
 
 def test_a_real_smoke_sweep_reports_statistics_and_gate(make_cfg, tmp_path: Path) -> None:
