@@ -20,10 +20,13 @@ import types
 import typing
 import warnings
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
+
+if TYPE_CHECKING:
+    from marl_sp.ppo import PPOSettings
 
 #: What a ``_target_`` may name: the classes conf/ and users configure, and the env factory, each as conf/
 #: spells it and defined in this project. A list, not a prefix: anything reachable under ``marl_sp.``
@@ -105,8 +108,9 @@ class RunSettings:
         _at_least("collector.num_workers", workers, 1)
 
 
-def check_config(cfg: DictConfig) -> None:
-    """Types and ranges of every key, and the targets of every group, before anything is built."""
+def check_config(cfg: DictConfig) -> PPOSettings:
+    """Types and ranges of every key, and the targets of every group, before anything is built; the algo
+    settings it builds on the way (``PPOSettings``), for the run to use."""
     check_targets(cfg)
     top = {f.name: cfg.get(f.name) for f in fields(RunSettings)}
     top["collector"] = OmegaConf.to_container(cfg.collector) if cfg.get("collector") is not None else None
@@ -116,9 +120,11 @@ def check_config(cfg: DictConfig) -> None:
         if cfg.get(group) is not None and cfg[group].get("_target_"):
             check_node(cfg[group], _target(cfg[group]), f"{group}.")
     build(cfg.model)  # settings only: their ranges, before any env or network exists
-    check_budget(cfg.total_env_steps, build(cfg.algo).frames_per_batch)
+    algo = build(cfg.algo)
+    check_budget(cfg.total_env_steps, algo.frames_per_batch)
     check_env(cfg.env)
     check_selfplay_config(cfg.selfplay)
+    return algo
 
 
 def check_budget(total_env_steps: int, frames_per_batch: int) -> None:

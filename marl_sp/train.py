@@ -18,12 +18,14 @@ import sys
 import time
 from collections import deque
 from pathlib import Path
+from typing import Any
 
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf, open_dict
+from tensordict import TensorDictBase
 from torchrl.checkpoint import GlobalRNGState, StopOnSignal
 from tqdm import tqdm
 
@@ -36,7 +38,14 @@ from marl_sp.loggers import CSVLogger
 from marl_sp.models import ModelFactory
 from marl_sp.ppo import GroupLearner, PPOSettings, as_fragments
 from marl_sp.run import EXIT_STOPPED, LockLost, RunDir, write_text
-from marl_sp.selfplay.selfplay import collection_policy, equal_learning, limit_learning, make_selfplay
+from marl_sp.selfplay.selfplay import (
+    SelfPlayContext,
+    SelfPlaySettings,
+    collection_policy,
+    equal_learning,
+    limit_learning,
+    make_selfplay,
+)
 from marl_sp.updates import parallel_by_default, update_groups
 
 #: The exit code of a run whose settings were refused (a ``ValueError`` naming the key): 2, a usage error.
@@ -94,8 +103,7 @@ def train(
         saved = run.load_checkpoint() if run.checkpoint.exists() else None
         if saved is not None:
             cfg = resumed_config(saved["config"], cfg, resume_overrides, run.checkpoint, run.path)
-        check_config(cfg)
-        algo = build(cfg.algo)
+        algo = check_config(cfg)
         iterations = math.ceil(cfg.total_env_steps / algo.frames_per_batch)
         if saved is not None and saved["iteration"] >= iterations:
             raise BudgetMet(
@@ -109,166 +117,263 @@ def train(
 
 
 def _train(
-    cfg: DictConfig, run: RunDir, saved: dict | None, algo, iterations: int, stop_file: Path | None
+    cfg: DictConfig,
+    run: RunDir,
+    saved: dict | None,
+    algo: PPOSettings,
+    iterations: int,
+    stop_file: Path | None,
 ) -> dict:
-    """Build, restore, loop, save."""
-    if cfg.torch_threads:
-        torch.set_num_threads(int(cfg.torch_threads))
-    torch.manual_seed(cfg.seed)
-    model = build(cfg.model)
-    # The engine's RNG cannot be saved: a resumed run reseeds its worlds from the iteration it resumes at.
-    start = saved["iteration"] if saved else 0
-    env_seed = cfg.seed + 7919 * start
-    record_derived(cfg, algo, model)
-    env = build(cfg.env, seed=env_seed)
-    worlds = equal_learning(cfg.selfplay, {g: len(a) for g, a in env.group_map.items()}, algo.num_envs)
-    if worlds > algo.num_envs:  # selfplay.equal_learning: more worlds than the baseline's
-        env.close()
-        with open_dict(cfg):
-            cfg.env.num_envs = worlds
-        env = build(cfg.env, seed=env_seed)
-    steps_per_world = algo.frames_per_batch // algo.num_envs
-    train_groups = resolve_train_groups(cfg, env)
-    learners = {g: GroupLearner(env, g, model, algo, device=cfg.device) for g in env.group_map}
-    policies = {g: learner.policy for g, learner in learners.items()}
-    task = make_task(cfg.env)
-    selfplay = make_selfplay(
-        cfg.selfplay,
-        env,
-        policies,
-        num_envs=worlds,
-        episode_length=cfg.env.get("max_cycles"),
-        run_dir=run.path,
-        seed=cfg.seed,
-        smoothing_episodes=cfg.metrics_smoothing_episodes,
-        # selfplay/reward=evaluation's worlds: whole episodes from a common start
-        make_eval_env=lambda worlds: build(cfg.env, num_envs=worlds, stagger=False),
-        task=task,
-    )
-    check_selfplay(cfg, selfplay, train_groups)
-    if worlds > algo.num_envs:
-        limit_learning(
-            learners, selfplay, algo.frames_per_batch // algo.rollout_fragment, algo.frames_per_batch
-        )
-    policy = collection_policy(policies, selfplay)
-    stats = EpisodeStats.for_env(env, task)
-    # the episodes behind each row's means: RLlib's metrics_smoothing_episodes
-    recent = deque(maxlen=cfg.metrics_smoothing_episodes)
-    # env_steps: the budget's (the baseline's worlds); extra_env_steps: selfplay.equal_learning's other worlds
-    counters = {"iteration": 0, "env_steps": 0, "agent_steps": 0, "extra_env_steps": 0, "wall_s": 0.0}
-    restore_checkpoint(run, saved, counters, learners, selfplay, recent)
-    # the iterations this run resumed at (its worlds reseeded there), for run.json and the report
-    resumed_at = [*saved.get("resumed_at", []), saved["iteration"]] if saved else []
-    config = OmegaConf.to_container(cfg, resolve=True)  # what ran, derived values included, as plain data
-    loggers = [CSVLogger(run.metrics, run.path)] + _extra_loggers(cfg, config, run.path, saved)
-
-    def status(state: str, **fields) -> None:
-        # the config too: what ran, for report and evaluate
-        run.write_status(
-            state,
-            iteration=counters["iteration"],
-            iterations=iterations,
-            resumed_at=resumed_at,
-            config=config,
-            **fields,
-        )
-
-    def save() -> None:
-        save_checkpoint(run, config, counters, learners, selfplay, recent, loggers, resumed_at)
-        status("running")
-
-    n_agents = sum(len(agents) for agents in env.group_map.values())
-    collector = BatchCollector(
-        env,
-        cfg.env,
-        policy,
-        frames_per_batch=worlds * steps_per_world,
-        num_envs=worlds,
-        num_workers=cfg.collector.num_workers,
-        env_seed=env_seed,
-        device=cfg.device,
-    )
-    # one minibatch-order generator per group, so that the groups' updates can run side by side
-    generators = {
-        g: torch.Generator().manual_seed(cfg.seed + start + 1_000_003 * i) for i, g in enumerate(train_groups)
-    }
-    parallel = cfg.get("parallel_updates", "auto")
-    if parallel == "auto":
-        parallel = parallel_by_default(cfg.device, len(train_groups))
-    bar = tqdm(total=iterations, initial=counters["iteration"], desc="train", disable=not cfg.progress)
+    """Algorithm 1: build and restore, then per iteration collect, record (the gate sees the policy that
+    collected), update, draw the next past policy, log, checkpoint."""
+    loop = Training(cfg, run, algo, iterations, saved)
     row: dict = {}
-    batches = iter(collector)
-    status("running")
+    batches = iter(loop.collector)
+    loop.status("running")
     try:
         with StopRequest(stop_signals(), stop_file) as stop:
-            while counters["iteration"] < iterations:
+            while loop.iteration < iterations:
                 t0 = time.perf_counter()
                 batch = next(batches)
                 t1 = time.perf_counter()
                 run.check_lock()  # before this iteration's first write (the menagerie's)
-                ended = stats.update(batch)
-                recent.extend(ended)
-                # the gate's view of the policy that collected, and which snapshot played, before a new draw
-                played = {
-                    g: {**sp.after_collection(counters["iteration"] + 1, batch, ended), **sp.metrics()}
-                    for g, sp in selfplay.items()
-                }
-                fragments = as_fragments(batch, algo.rollout_fragment)
-                learned = update_groups(
-                    {g: learners[g] for g in train_groups}, fragments, generators, parallel=parallel
-                )
-                for g in train_groups:  # before the next collection samples, before a checkpoint keeps them
-                    learners[g].check_finite(fragments)
+                ended, played = loop.record(batch)
+                learned = loop.update(batch)
                 t2 = time.perf_counter()
                 run.check_lock()  # again after the update: the logs and the checkpoint
-
-                counters["iteration"] += 1
-                for sp in selfplay.values():
-                    sp.resample(counters["iteration"])
-                collector.update_policy_weights_()
-                counters["env_steps"] += algo.frames_per_batch
-                counters["agent_steps"] += algo.frames_per_batch * n_agents
-                counters["extra_env_steps"] += (worlds - algo.num_envs) * steps_per_world
-                counters["wall_s"] += t2 - t0
-                smoothed = mean_records(list(recent))
-                row = {
-                    **counters,
-                    **smoothed,
-                    **iteration_means(ended, smoothed),
-                    **{f"{g}/{k}": v for g, group_stats in learned.items() for k, v in group_stats.items()},
-                    **{f"{g}/{k}": v for g, sp_stats in played.items() for k, v in sp_stats.items()},
-                    "env_steps_per_s": worlds * steps_per_world / (t2 - t0),
-                    "agent_steps_per_s": worlds * steps_per_world * n_agents / (t2 - t0),
-                    "episodes_this_iteration": len(ended),
-                    "collect_s": t1 - t0,
-                    "train_s": t2 - t1,
-                }
-                for logger in loggers:
-                    logger.log(row)
-                done = counters["iteration"] == iterations
-                if done or stop.requested or counters["iteration"] % cfg.checkpoint_every == 0:
-                    save()
-                bar.set_postfix(progress_fields(row, task), refresh=False)
-                bar.update(1)
+                loop.advance(seconds=t2 - t0)
+                row = loop.log(ended, learned, played, collect_s=t1 - t0, train_s=t2 - t1)
+                done = loop.iteration == iterations
+                if done or stop.requested or loop.iteration % cfg.checkpoint_every == 0:
+                    loop.save()
                 if stop.requested and not done:
-                    status("stopped", signal=stop.signal_name)
-                    raise RunStopped(stop.signal_name, counters["iteration"], run.checkpoint)
-        status("complete")
+                    loop.status("stopped", signal=stop.signal_name)
+                    raise RunStopped(stop.signal_name, loop.iteration, run.checkpoint)
+        loop.status("complete")
     except LockLost:  # another writer may be in: run.json is no longer this process's to write
         raise
     except (RunStopped, KeyboardInterrupt):  # KeyboardInterrupt: a second signal, mid-iteration
         if not isinstance(sys.exc_info()[1], RunStopped):
-            status("stopped", signal="a second signal, mid-iteration")
+            loop.status("stopped", signal="a second signal, mid-iteration")
         raise
     except BaseException as err:
-        status("crashed", error=f"{type(err).__name__}: {err}")
+        loop.status("crashed", error=f"{type(err).__name__}: {err}")
         raise
     finally:
-        bar.close()
-        collector.shutdown()
-        for logger in loggers:
-            logger.close()
+        loop.close()
     return row
+
+
+class Training:
+    """A run's parts and state, built and restored from its checkpoint (or started afresh), with one
+    method per step of the loop in ``_train``."""
+
+    def __init__(
+        self, cfg: DictConfig, run: RunDir, algo: PPOSettings, iterations: int, saved: dict | None
+    ) -> None:
+        self.cfg, self.run, self.algo, self.iterations = cfg, run, algo, iterations
+        if cfg.torch_threads:
+            torch.set_num_threads(int(cfg.torch_threads))
+        torch.manual_seed(cfg.seed)
+        model = build(cfg.model)
+        # The engine's RNG cannot be saved: a resumed run reseeds its worlds from the iteration it resumes at.
+        start = saved["iteration"] if saved else 0
+        env_seed = cfg.seed + 7919 * start
+        record_derived(cfg, algo, model)
+        settings = SelfPlaySettings.from_config(cfg.selfplay)
+        self.env, self.worlds = build_env(cfg, algo, settings, env_seed)
+        self.steps_per_world = algo.frames_per_batch // algo.num_envs
+        self.n_agents = sum(len(agents) for agents in self.env.group_map.values())
+        self.train_groups = resolve_train_groups(cfg, self.env)
+        self.learners = {
+            g: GroupLearner(self.env, g, model, algo, device=cfg.device) for g in self.env.group_map
+        }
+        policies = {g: learner.policy for g, learner in self.learners.items()}
+        self.task = make_task(cfg.env)
+        context = SelfPlayContext(
+            group_sizes={g: len(agents) for g, agents in self.env.group_map.items()},
+            num_envs=self.worlds,
+            episode_length=cfg.env.get("max_cycles"),
+            run_dir=run.path,
+            seed=cfg.seed,
+            smoothing_episodes=cfg.metrics_smoothing_episodes,
+            actors={g: p.actor for g, p in policies.items()},
+            # selfplay/reward=evaluation's worlds: whole episodes from a common start
+            make_eval_env=lambda worlds: build(cfg.env, num_envs=worlds, stagger=False),
+            task=self.task,
+        )
+        self.selfplay = make_selfplay(settings, policies, context)
+        check_selfplay(cfg, self.selfplay, self.train_groups)
+        if self.worlds > algo.num_envs:
+            limit_learning(
+                self.learners,
+                self.selfplay,
+                algo.frames_per_batch // algo.rollout_fragment,
+                algo.frames_per_batch,
+            )
+        policy = collection_policy(policies, self.selfplay)
+        self.stats = EpisodeStats.for_env(self.env, self.task)
+        # the episodes behind each row's means: RLlib's metrics_smoothing_episodes
+        self.recent = deque(maxlen=cfg.metrics_smoothing_episodes)
+        # env_steps: the budget's (the baseline's worlds); extra_env_steps: equal_learning's other worlds
+        self.counters = {
+            "iteration": 0,
+            "env_steps": 0,
+            "agent_steps": 0,
+            "extra_env_steps": 0,
+            "wall_s": 0.0,
+        }
+        self.restore(saved)
+        # the iterations this run resumed at (its worlds reseeded there), for run.json and the report
+        self.resumed_at = [*saved.get("resumed_at", []), saved["iteration"]] if saved else []
+        self.config = OmegaConf.to_container(cfg, resolve=True)  # what ran, derived values included
+        self.loggers = [CSVLogger(run.metrics, run.path)] + _extra_loggers(cfg, self.config, run.path, saved)
+        self.collector = BatchCollector(
+            self.env,
+            cfg.env,
+            policy,
+            frames_per_batch=self.worlds * self.steps_per_world,
+            num_envs=self.worlds,
+            num_workers=cfg.collector.num_workers,
+            env_seed=env_seed,
+            device=cfg.device,
+        )
+        # one minibatch-order generator per group, so that the groups' updates can run side by side
+        self.generators = {
+            g: torch.Generator().manual_seed(cfg.seed + start + 1_000_003 * i)
+            for i, g in enumerate(self.train_groups)
+        }
+        parallel = cfg.get("parallel_updates", "auto")
+        self.parallel = (
+            parallel_by_default(cfg.device, len(self.train_groups)) if parallel == "auto" else parallel
+        )
+        self.bar = tqdm(total=iterations, initial=self.iteration, desc="train", disable=not cfg.progress)
+
+    @property
+    def iteration(self) -> int:
+        """The iterations done."""
+        return self.counters["iteration"]
+
+    def restore(self, saved: dict | None) -> None:
+        """Put the run back where its checkpoint left it, logs cut back to match; or start it afresh."""
+        if (
+            saved is None
+        ):  # a fresh start: rows and events a killed run left before its first checkpoint are void
+            self.run.truncate_logs(None)
+            self.selfplay.start(iteration=0)
+            return
+        for group, state in saved["learners"].items():
+            self.learners[group].load_state_dict(state)
+        self.counters.update(saved["counters"])
+        self.recent.extend(saved["recent_episodes"])
+        restore_rng(saved["rng"])
+        self.run.truncate_logs(self.iteration)
+        self.selfplay.load_state_dict(saved["selfplay"])
+
+    def record(self, batch: TensorDictBase) -> tuple[list[dict], dict[str, float]]:
+        """The episodes that ended in ``batch``; self-play's metrics, its gate having seen the policy that
+        collected (before the update) and which snapshot played (before a new draw)."""
+        ended = self.stats.update(batch)
+        self.recent.extend(ended)
+        return ended, self.selfplay.observe(self.iteration + 1, batch, ended)
+
+    def update(self, batch: TensorDictBase) -> dict[str, dict[str, float]]:
+        """Every training group's PPO update on ``batch``; their statistics, by group."""
+        fragments = as_fragments(batch, self.algo.rollout_fragment)
+        learners = {g: self.learners[g] for g in self.train_groups}
+        learned = update_groups(learners, fragments, self.generators, parallel=self.parallel)
+        for (
+            learner
+        ) in learners.values():  # before the next collection samples, before a checkpoint keeps them
+            learner.check_finite(fragments)
+        return learned
+
+    def advance(self, seconds: float) -> None:
+        """The iteration done: count it, let self-play draw for the next ones, send the collector the new
+        weights."""
+        self.counters["iteration"] += 1
+        self.selfplay.after_update(self.iteration)
+        self.collector.update_policy_weights_()
+        self.counters["env_steps"] += self.algo.frames_per_batch
+        self.counters["agent_steps"] += self.algo.frames_per_batch * self.n_agents
+        self.counters["extra_env_steps"] += (self.worlds - self.algo.num_envs) * self.steps_per_world
+        self.counters["wall_s"] += seconds
+
+    def log(self, ended: list[dict], learned: dict, played: dict, collect_s: float, train_s: float) -> dict:
+        """The iteration's metrics row, written to every logger and shown on the progress bar."""
+        smoothed = mean_records(list(self.recent))
+        env_steps_per_s = self.worlds * self.steps_per_world / (collect_s + train_s)
+        row = {
+            **self.counters,
+            **smoothed,
+            **iteration_means(ended, smoothed),
+            **{f"{g}/{k}": v for g, group_stats in learned.items() for k, v in group_stats.items()},
+            **played,
+            "env_steps_per_s": env_steps_per_s,
+            "agent_steps_per_s": env_steps_per_s * self.n_agents,
+            "episodes_this_iteration": len(ended),
+            "collect_s": collect_s,
+            "train_s": train_s,
+        }
+        for logger in self.loggers:
+            logger.log(row)
+        self.bar.set_postfix(progress_fields(row, self.task), refresh=False)
+        self.bar.update(1)
+        return row
+
+    def save(self) -> None:
+        """Everything a resumed run needs, as plain data (loads with ``weights_only=True``).
+
+        Snapshot parameters live in the menagerie's folders; the checkpoint lists the members, and only
+        once it is safely written are folders no checkpoint refers to any more deleted.
+        """
+        wandb_id = next((lg.id for lg in self.loggers if hasattr(lg, "id")), None)
+        self.run.save_checkpoint(
+            {
+                "config": self.config,
+                "iteration": self.iteration,
+                "counters": dict(self.counters),
+                "learners": {g: learner.state_dict() for g, learner in self.learners.items()},
+                "selfplay": self.selfplay.state_dict(),
+                "recent_episodes": list(self.recent),
+                "rng": GlobalRNGState().state_dict(),
+                "wandb_id": wandb_id,
+                "resumed_at": list(self.resumed_at),
+            }
+        )
+        self.selfplay.after_checkpoint()
+        self.status("running")
+
+    def status(self, state: str, **fields) -> None:
+        """The run's state in run.json, with the config: what ran, for report and evaluate."""
+        self.run.write_status(
+            state,
+            iteration=self.iteration,
+            iterations=self.iterations,
+            resumed_at=self.resumed_at,
+            config=self.config,
+            **fields,
+        )
+
+    def close(self) -> None:
+        self.bar.close()
+        self.collector.shutdown()
+        for logger in self.loggers:
+            logger.close()
+
+
+def build_env(
+    cfg: DictConfig, algo: PPOSettings, settings: SelfPlaySettings, env_seed: int
+) -> tuple[Any, int]:
+    """The env and its number of worlds: ``algo.num_envs``, or more under ``selfplay.equal_learning``."""
+    env = build(cfg.env, seed=env_seed)
+    worlds = equal_learning(settings, {g: len(a) for g, a in env.group_map.items()}, algo.num_envs)
+    if worlds > algo.num_envs:  # the env again, with the extra worlds (recorded in the run's config)
+        env.close()
+        with open_dict(cfg):
+            cfg.env.num_envs = worlds
+        env = build(cfg.env, seed=env_seed)
+    return env, worlds
 
 
 def iteration_means(ended: list[dict], smoothed: dict) -> dict[str, float]:
@@ -276,23 +381,6 @@ def iteration_means(ended: list[dict], smoothed: dict) -> dict[str, float]:
     where none ended), beside the smoothed ones."""
     means = mean_records(ended)
     return {f"{k}_iter": means.get(k, math.nan) for k in smoothed if k != "episodes"}
-
-
-def restore_checkpoint(run: RunDir, saved: dict | None, counters, learners, selfplay, recent) -> None:
-    """Put the run back where its checkpoint left it, logs cut back to match; or start it afresh."""
-    if saved is None:  # a fresh start: rows and events a killed run left before its first checkpoint are void
-        run.truncate_logs(None)
-        for sp in selfplay.values():
-            sp.start(iteration=0)
-        return
-    for group, state in saved["learners"].items():
-        learners[group].load_state_dict(state)
-    counters.update(saved["counters"])
-    recent.extend(saved["recent_episodes"])
-    restore_rng(saved["rng"])
-    run.truncate_logs(counters["iteration"])
-    for group, sp in selfplay.items():
-        sp.load_state_dict(saved["selfplay"][group])
 
 
 def restore_rng(state: dict) -> None:
@@ -317,32 +405,6 @@ def stop_signals() -> tuple[int, ...]:
     if preempt is not None and callable(signal.getsignal(preempt)):
         signals.append(preempt)
     return tuple(signals)
-
-
-def save_checkpoint(
-    run: RunDir, config: dict, counters, learners, selfplay, recent, loggers, resumed_at=()
-) -> None:
-    """Everything a resumed run needs, as plain data (loads with ``weights_only=True``).
-
-    Snapshot parameters live in the menagerie's folders; the checkpoint lists the members, and only
-    once it is safely written are folders no checkpoint refers to any more deleted.
-    """
-    wandb_id = next((lg.id for lg in loggers if hasattr(lg, "id")), None)
-    run.save_checkpoint(
-        {
-            "config": config,
-            "iteration": counters["iteration"],
-            "counters": dict(counters),
-            "learners": {g: learner.state_dict() for g, learner in learners.items()},
-            "selfplay": {g: sp.state_dict() for g, sp in selfplay.items()},
-            "recent_episodes": list(recent),
-            "rng": GlobalRNGState().state_dict(),
-            "wandb_id": wandb_id,
-            "resumed_at": list(resumed_at),
-        }
-    )
-    for sp in selfplay.values():
-        sp.menagerie.collect_garbage(keep=sp.kept_snapshots())
 
 
 def _extra_loggers(cfg: DictConfig, config: dict, run_dir: Path, saved: dict | None) -> list:

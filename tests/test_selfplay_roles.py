@@ -16,9 +16,10 @@ from marl_sp.selfplay import (
     MaxRewardGate,
     Opponents,
     Restart,
-    Role,
     SelfPlay,
     SelfPlayActor,
+    SelfPlayContext,
+    SelfPlaySettings,
     Teammates,
     UniformSampler,
 )
@@ -27,25 +28,28 @@ from marl_sp.train import train
 NUM_ENVS, T = 4, 50
 
 
-def setup(role: Role, tmp_path):
+def node(part: type, **settings) -> dict:
+    """The config that builds ``part`` with ``settings``."""
+    return {"_target_": f"marl_sp.selfplay.{part.__name__}", **settings}
+
+
+def setup(role: dict, tmp_path):
     torch.manual_seed(0)
     env = make_env("adversarial_pursuit", num_envs=NUM_ENVS, map_size=20, max_cycles=100)
     algo = PPOSettings(frames_per_batch=NUM_ENVS * T, rollout_fragment=T, minibatch_size=64, num_epochs=1)
     learners = {g: GroupLearner(env, g, MLP(hidden=[32]), algo) for g in env.group_map}
     actor = SelfPlayActor("predator", learners["predator"].policy)
-    sp = SelfPlay(
-        "predator",
-        actor,
+    settings = SelfPlaySettings(
+        name="test",
+        groups=["predator"],
         size=4,
-        gate=MaxRewardGate(),
-        sampler=UniformSampler(),
+        gate=node(MaxRewardGate),
+        sampler=node(UniformSampler),
         role=role,
-        num_envs=NUM_ENVS,
-        n_agents=5,
-        episode_length=100,
-        directory=tmp_path / "m",
-        log_path=tmp_path / "m.jsonl",
     )
+    group_sizes = {g: len(agents) for g, agents in env.group_map.items()}
+    context = SelfPlayContext(group_sizes, num_envs=NUM_ENVS, episode_length=100, run_dir=tmp_path)
+    sp = SelfPlay("predator", actor, settings, context)
     policy = TensorDictSequential(actor, learners["prey"].actor)
     collector = Collector(
         env, policy, frames_per_batch=NUM_ENVS * T, total_frames=-1, auto_register_policy_transforms=False
@@ -63,7 +67,7 @@ def set_policy_to_one_action(actor_module, action: int):
 
 
 def test_teammates_snapshot_plays_frozen_and_only_current_agents_train(tmp_path):
-    env, learners, actor, sp, batches = setup(Teammates(frozen_share=0.4), tmp_path)
+    env, learners, actor, sp, batches = setup(node(Teammates, frozen_share=0.4), tmp_path)
     sp.start(iteration=0)  # the menagerie holds the initial policy, sampled for the teammates
     set_policy_to_one_action(actor.frozen_actor, 2)  # frozen agents stay
     set_policy_to_one_action(actor.current, 0)  # current agents move up
@@ -88,7 +92,7 @@ def test_teammates_snapshot_plays_frozen_and_only_current_agents_train(tmp_path)
 
 
 def test_snapshot_parameters_stay_bit_identical_while_training_goes_on(tmp_path):
-    env, learners, actor, sp, batches = setup(Teammates(frozen_share=0.4), tmp_path)
+    env, learners, actor, sp, batches = setup(node(Teammates, frozen_share=0.4), tmp_path)
     sp.start(iteration=0)
     first_seen = {}
     for iteration in range(1, 5):
@@ -107,7 +111,7 @@ def test_snapshot_parameters_stay_bit_identical_while_training_goes_on(tmp_path)
 
 
 def test_restart_starts_the_iteration_from_exactly_the_sampled_snapshot(tmp_path):
-    env, learners, actor, sp, batches = setup(Restart(resample_every=2), tmp_path)
+    env, learners, actor, sp, batches = setup(node(Restart, resample_every=2), tmp_path)
     sp.start(iteration=0)
     for iteration in (1, 2):
         batch = next(batches)
@@ -124,7 +128,7 @@ def test_restart_starts_the_iteration_from_exactly_the_sampled_snapshot(tmp_path
 
 
 def test_opponents_train_the_group_only_on_the_worlds_it_played(tmp_path):
-    env, learners, actor, sp, batches = setup(Opponents(frozen_share=0.5), tmp_path)
+    env, learners, actor, sp, batches = setup(node(Opponents, frozen_share=0.5), tmp_path)
     sp.start(iteration=0)
     batch = next(batches)
     frozen = batch["predator", "frozen"]  # [worlds, T, agents]
@@ -213,7 +217,7 @@ def test_menagerie_snapshots_are_the_parameters_that_collected_and_survive_resum
 
 
 def test_a_draw_evicted_before_the_checkpoint_still_plays_after_resume(tmp_path):
-    role = Opponents(frozen_share=0.5, resample_every=100)
+    role = node(Opponents, frozen_share=0.5, resample_every=100)
     env, learners, actor, sp, batches = setup(role, tmp_path)
     sp.start(iteration=0)  # draws the initial policy (id 0), which stays the draw for 100 iterations
     sp.menagerie.members[0].reward = -1e9  # ranked lowest, so the gate evicts it once the menagerie is full

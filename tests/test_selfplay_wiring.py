@@ -16,6 +16,7 @@ from marl_sp.selfplay import (
     Opponents,
     Restart,
     SelfPlayActor,
+    SelfPlayContext,
     SelfPlaySettings,
     Teammates,
     collection_policy,
@@ -34,9 +35,9 @@ def build_selfplay(make_cfg, tmp_path, *overrides: str):
     policies = {g: learner.policy for g, learner in learners.items()}
     early = TensorDictSequential(*(p.actor for p in policies.values()))  # the order that used to break
     before = dict(policies)
-    selfplay = make_selfplay(
-        cfg.selfplay, env, policies, num_envs=NUM_ENVS, episode_length=100, run_dir=tmp_path, seed=0
-    )
+    group_sizes = {g: len(agents) for g, agents in env.group_map.items()}
+    context = SelfPlayContext(group_sizes, num_envs=NUM_ENVS, episode_length=100, run_dir=tmp_path)
+    selfplay = make_selfplay(SelfPlaySettings.from_config(cfg.selfplay), policies, context)
     return cfg, env, learners, policies, before, early, selfplay
 
 

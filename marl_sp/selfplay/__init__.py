@@ -15,7 +15,14 @@ from marl_sp.selfplay.samplers import (
     Sampler,
     UniformSampler,
 )
-from marl_sp.selfplay.selfplay import SelfPlay, SelfPlaySettings, collection_policy, make_selfplay
+from marl_sp.selfplay.selfplay import (
+    SelfPlay,
+    SelfPlayContext,
+    SelfPlays,
+    SelfPlaySettings,
+    collection_policy,
+    make_selfplay,
+)
 
 __all__ = [
     "BatchReward",
@@ -39,7 +46,9 @@ __all__ = [
     "Sampler",
     "SelfPlay",
     "SelfPlayActor",
+    "SelfPlayContext",
     "SelfPlaySettings",
+    "SelfPlays",
     "Snapshot",
     "Teammates",
     "UniformSampler",

@@ -11,69 +11,86 @@ Per iteration, around the usual collect-and-update step of that group:
 
 How the sampled policy plays is its ``Role``'s (``roles.py``: teammates, opponents, restart).
 
-Nothing here changes the caller's actors: ``make_selfplay`` returns one ``SelfPlay`` per self-playing group,
-each with its own ``SelfPlayActor`` around that group's policy, and ``collection_policy`` composes the
-policy that collects from them, so the wiring cannot be done in an order that loses the frozen agents.
+Nothing here changes the caller's actors: ``make_selfplay`` returns ``SelfPlays``, one ``SelfPlay`` per
+self-playing group (none under ``selfplay=none``), each with its own ``SelfPlayActor`` around that group's
+policy, and ``collection_policy`` composes the policy that collects from them, so the wiring cannot be done
+in an order that loses the frozen agents. The training loop calls ``SelfPlays`` once per step.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
+from torch import nn
 
 from marl_sp.ppo import GroupPolicy, current_policy_steps
 from marl_sp.run import RunDir, append_jsonl
 from marl_sp.selfplay.actor import SelfPlayActor
-from marl_sp.selfplay.gates import Gate
 from marl_sp.selfplay.menagerie import Menagerie, Snapshot
-from marl_sp.selfplay.rewards import BatchReward, GateReward, RewardContext, reward_node
-from marl_sp.selfplay.roles import Role
-from marl_sp.selfplay.samplers import Sampler
+from marl_sp.selfplay.rewards import RewardContext, reward_node
+
+
+@dataclass(frozen=True)
+class SelfPlayContext:
+    """What self-play takes from the run: the env's groups, the worlds of a batch, where to write, the seed,
+    and what the gate's reward reads (``rewards.RewardContext``)."""
+
+    group_sizes: Mapping[str, int]  # the env's agents per group
+    num_envs: int  # the worlds of a batch
+    episode_length: int | None  # the env's max_cycles: a policy's reward is measured per episode
+    run_dir: Path
+    seed: int = 0
+    smoothing_episodes: int = 100  # selfplay/reward=smoothed's episodes
+    actors: Mapping[str, nn.Module] = field(default_factory=dict)  # every group's current actor
+    make_eval_env: Callable[[int], Any] | None = None  # worlds -> an env, for selfplay/reward=evaluation
+    task: Any = None
 
 
 class SelfPlay:
-    """Self-play of one group: a ``Menagerie``, a ``Gate``, a ``Sampler`` and a ``Role``."""
+    """Self-play of one group: a ``Menagerie``, a ``Gate``, a ``Sampler`` and a ``Role``, built from the
+    scheme's ``settings``."""
 
     def __init__(
-        self,
-        group: str,
-        actor: SelfPlayActor,
-        *,
-        size: int,
-        gate: Gate,
-        sampler: Sampler,
-        role: Role,
-        num_envs: int,
-        n_agents: int,
-        episode_length: int,
-        directory: str | Path,
-        log_path: str | Path,
-        reward_window: int = 1,
-        reward: GateReward | None = None,
-        context: RewardContext | None = None,
-        gate_every: int = 1,
-        seed: int = 0,
-        run_dir: str | Path | None = None,
+        self, group: str, actor: SelfPlayActor, settings: SelfPlaySettings, context: SelfPlayContext
     ) -> None:
-        role.check_group(group, n_agents, num_envs)
-        self.group, self.actor, self.gate, self.sampler, self.role = group, actor, gate, sampler, role
-        self.menagerie = Menagerie(size, directory, run_dir, template=TensorDict.from_module(actor.current))
-        self.run_dir = run_dir
-        self.num_envs, self.n_agents, self.episode_length = num_envs, n_agents, episode_length
-        self.log_path = Path(log_path)
-        self.rewards: deque[float] = deque(maxlen=reward_window)  # the batch rewards, for the log
-        self.reward = reward if reward is not None else BatchReward()
-        self.reward.bind(context or RewardContext(group, reward_window=reward_window))
-        self.gate_every = gate_every
-        self.generator = torch.Generator().manual_seed(seed)
+        from marl_sp.config import build
+
+        self.group, self.actor = group, actor
+        self.gate, self.sampler, self.role = (
+            build(p) for p in (settings.gate, settings.sampler, settings.role)
+        )
+        self.num_envs, self.n_agents = context.num_envs, context.group_sizes[group]
+        self.episode_length = context.episode_length
+        self.role.check_group(group, self.n_agents, self.num_envs)
+        self.run_dir = context.run_dir
+        run = RunDir(context.run_dir)
+        self.menagerie = Menagerie(
+            settings.size, run.menagerie(group), self.run_dir, template=TensorDict.from_module(actor.current)
+        )
+        self.log_path = run.menagerie_log
+        self.reward = build(settings.reward)
+        self.reward.bind(
+            RewardContext(
+                group,
+                reward_window=settings.reward_window,
+                smoothing_episodes=context.smoothing_episodes,
+                policies=context.actors,
+                make_env=context.make_eval_env,
+                task=context.task,
+            )
+        )
+        self.gate_every = settings.gate_every
+        self.generator = torch.Generator().manual_seed(
+            context.seed + 1000 * (settings.groups.index(group) + 1)
+        )
         self.sampled: Snapshot | None = None
         self.restarted_from: int | None = None  # set while the current policy is exactly a member
 
@@ -94,7 +111,6 @@ class SelfPlay:
         """Gate the policy that collected ``batch`` (every ``gate_every`` iterations); tell the sampler how
         it fared. ``episodes``: the episode records (``EpisodeStats``) that ended in ``batch``."""
         reward = self.own_reward(batch)
-        self.rewards.append(reward)
         key = f"{self.group}/reward_per_agent"
         self.reward.observe(reward, [e[key] for e in episodes if key in e])
         if self.sampled is not None:
@@ -177,7 +193,6 @@ class SelfPlay:
             "sampled": None if self.sampled is None else self.sampled.meta(),
             "frozen": self.actor.frozen,
             "restarted_from": self.restarted_from,
-            "rewards": list(self.rewards),
             "gate_reward": self.reward.state_dict(),
             "generator": self.generator.get_state(),
         }
@@ -193,9 +208,8 @@ class SelfPlay:
             self.role.resume(self.actor, self.sampled)
         self.actor.frozen = state["frozen"]
         self.restarted_from = state["restarted_from"]
-        self.rewards.extend(state["rewards"])
-        # a checkpoint from before selfplay.reward: its batch rewards were the gate's
-        self.reward.load_state_dict(state.get("gate_reward", {"rewards": state["rewards"]}))
+        # a checkpoint from before selfplay.reward: its batch rewards (its "rewards") were the gate's
+        self.reward.load_state_dict(state.get("gate_reward", {"rewards": state.get("rewards", [])}))
         self.generator.set_state(state["generator"])
 
     def kept_snapshots(self) -> set[int]:
@@ -243,7 +257,9 @@ class SelfPlaySettings:
 
     @classmethod
     def from_config(cls, node: Mapping[str, Any]) -> SelfPlaySettings:
-        """The settings of a scheme's config (a mapping), naming a key the scheme does not have."""
+        """The settings of a scheme's config (a mapping or a config node), naming a key the scheme does
+        not have."""
+        node = OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else dict(node)
         keys = {f.name for f in fields(cls)}
         unknown = sorted(str(k) for k in node if k not in keys and not str(k).startswith("_"))
         if unknown:
@@ -251,94 +267,101 @@ class SelfPlaySettings:
         return cls(**{k: v for k, v in node.items() if k in keys})
 
 
+class SelfPlays(Mapping[str, SelfPlay]):
+    """Every self-playing group's ``SelfPlay``, by group, behind one call per step of the training loop;
+    empty (every call does nothing) under ``selfplay=none``."""
+
+    def __init__(self, by_group: Mapping[str, SelfPlay] | None = None) -> None:
+        self.by_group = dict(by_group or {})
+
+    def __getitem__(self, group: str) -> SelfPlay:
+        return self.by_group[group]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.by_group)
+
+    def __len__(self) -> int:
+        return len(self.by_group)
+
+    def start(self, iteration: int = 0) -> None:
+        """A fresh run: each menagerie starts with the initial policy, and the first draw is made."""
+        for sp in self.values():
+            sp.start(iteration)
+
+    def observe(self, iteration: int, batch: TensorDictBase, episodes: list[dict[str, float]]) -> dict:
+        """The batch of ``iteration`` collected (before the update): each group gates the policy that
+        collected it; its metrics, as ``<group>/<metric>``."""
+        return {
+            f"{g}/{k}": v
+            for g, sp in self.items()
+            for k, v in {**sp.after_collection(iteration, batch, episodes), **sp.metrics()}.items()
+        }
+
+    def after_update(self, iteration: int) -> None:
+        """``iteration`` done: each group draws its past policy for the next ones (when its role says)."""
+        for sp in self.values():
+            sp.resample(iteration)
+
+    def state_dict(self) -> dict[str, dict[str, Any]]:
+        return {g: sp.state_dict() for g, sp in self.items()}
+
+    def load_state_dict(self, state: Mapping[str, dict[str, Any]]) -> None:
+        for group, sp in self.items():
+            sp.load_state_dict(state[group])
+
+    def after_checkpoint(self) -> None:
+        """A checkpoint is safely written: delete the snapshot folders it no longer refers to (neither a
+        member nor the draw that is playing)."""
+        for sp in self.values():
+            sp.menagerie.collect_garbage(keep=sp.kept_snapshots())
+
+
 def make_selfplay(
-    cfg,
-    env,
-    policies: Mapping[str, GroupPolicy],
-    *,
-    num_envs: int,
-    episode_length: int | None,
-    run_dir: str | Path,
-    seed: int,
-    smoothing_episodes: int = 100,
-    make_eval_env=None,
-    task=None,
-) -> dict[str, SelfPlay]:
-    """One ``SelfPlay`` per group in ``cfg.groups`` (a ``conf/selfplay/`` scheme); none for ``none``.
+    settings: SelfPlaySettings, policies: Mapping[str, GroupPolicy], context: SelfPlayContext
+) -> SelfPlays:
+    """One ``SelfPlay`` per group in ``settings.groups`` (a ``conf/selfplay/`` scheme); none for ``none``.
 
     Each wraps its group's policy (from ``policies``, which is left as it is) in a ``SelfPlayActor`` of
-    its own; ``collection_policy`` puts those actors in the policy that collects. ``smoothing_episodes``,
-    ``make_eval_env`` (worlds -> an env) and ``task`` are what ``selfplay/reward=smoothed`` and
-    ``=evaluation`` read.
+    its own; ``collection_policy`` puts those actors in the policy that collects.
     """
-    from omegaconf import OmegaConf
-
-    from marl_sp.config import build
-
-    node = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
-    settings = SelfPlaySettings.from_config(node)
     if not settings.groups:
-        return {}
-    unknown = [g for g in settings.groups if g not in env.group_map]
+        return SelfPlays()
+    unknown = [g for g in settings.groups if g not in context.group_sizes]
     if unknown:
         raise ValueError(
-            f"selfplay.groups {unknown} are not groups of this env; choices: {list(env.group_map)}"
+            f"selfplay.groups {unknown} are not groups of this env; choices: {list(context.group_sizes)}"
         )
-    if not episode_length:
+    if not context.episode_length:
         raise ValueError(
             "self-play needs the env's episode length (env.max_cycles) to measure a policy's reward"
         )
-    role = build(cfg.role)
-    actors = {g: p.actor for g, p in policies.items()}
-    out = {}
-    for i, group in enumerate(settings.groups):
-        n_agents = len(env.group_map[group])
-        context = RewardContext(
-            group,
-            reward_window=settings.reward_window,
-            smoothing_episodes=smoothing_episodes,
-            policies=actors,
-            make_env=make_eval_env,
-            task=task,
-        )
-        out[group] = SelfPlay(
-            group,
-            SelfPlayActor(group, policies[group], num_envs=num_envs, n_agents=n_agents),
-            size=settings.size,
-            gate=build(cfg.gate),
-            sampler=build(cfg.sampler),
-            role=role,
-            num_envs=num_envs,
-            n_agents=n_agents,
-            episode_length=episode_length,
-            directory=RunDir(run_dir).menagerie(group),
-            log_path=RunDir(run_dir).menagerie_log,
-            reward_window=settings.reward_window,
-            reward=build(OmegaConf.create(settings.reward)),
-            context=context,
-            gate_every=settings.gate_every,
-            seed=seed + 1000 * (i + 1),
-            run_dir=run_dir,
-        )
-    return out
+    return SelfPlays(
+        {
+            group: SelfPlay(
+                group,
+                SelfPlayActor(
+                    group, policies[group], num_envs=context.num_envs, n_agents=context.group_sizes[group]
+                ),
+                settings,
+                context,
+            )
+            for group in settings.groups
+        }
+    )
 
 
-def equal_learning(cfg, group_sizes: Mapping[str, int], num_envs: int) -> int:
+def equal_learning(settings: SelfPlaySettings, group_sizes: Mapping[str, int], num_envs: int) -> int:
     """The worlds a batch is collected from under ``selfplay.equal_learning``: ``num_envs`` (the baseline's),
     or more, so that every self-playing group's current policy acts in at least as many agent steps as the
     whole group does in ``num_envs`` worlds (the role's frozen agents take the rest). The learners are then
     limited to the baseline's transitions (``limit_learning``), so every group takes the baseline's SGD steps
     on the baseline's number of transitions per iteration; the extra worlds' env steps are self-play's
     overhead (``extra_env_steps``), like the gate's evaluation episodes."""
-    from omegaconf import OmegaConf
-
     from marl_sp.config import build
 
-    node = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
-    settings = SelfPlaySettings.from_config(node)
     if not settings.groups or not settings.equal_learning:
         return num_envs
-    role = build(cfg.role)
+    role = build(settings.role)
     return max(
         role.equal_learning_worlds(num_envs, group_sizes[g]) for g in settings.groups if g in group_sizes
     )
