@@ -1,7 +1,9 @@
 """``python -m marl_sp.train [overrides]``: PPO with parameter sharing per group, as a Hydra app.
 
-One iteration: collect ``algo.frames_per_batch`` env steps from ``num_envs`` worlds with every group's
-current shared policy, record the episodes that ended, and let each training group take its PPO update.
+One iteration (``_train``, Algorithm 1; ``Training`` holds the run's parts): collect ``algo.frames_per_batch``
+env steps from ``num_envs`` worlds with every group's current shared policy, record the episodes that ended
+and let self-play's gate see the policy that collected, let each training group take its PPO update, let
+self-play draw the next past policy, log a row, checkpoint.
 Episode statistics are moving means over the last ``metrics_smoothing_episodes`` episodes (RLlib's), with
 the episodes that ended in the iteration alone in ``<statistic>_iter`` columns.
 Metrics go to ``metrics.csv`` (and wandb), checkpoints to ``checkpoints/last.pt`` in the run dir.
@@ -171,7 +173,7 @@ class Training:
     def __init__(
         self, cfg: DictConfig, run: RunDir, algo: PPOSettings, iterations: int, saved: dict | None
     ) -> None:
-        self.cfg, self.run, self.algo, self.iterations = cfg, run, algo, iterations
+        self.run, self.algo, self.iterations = run, algo, iterations
         if cfg.torch_threads:
             torch.set_num_threads(int(cfg.torch_threads))
         torch.manual_seed(cfg.seed)
@@ -181,17 +183,15 @@ class Training:
         env_seed = cfg.seed + 7919 * start
         record_derived(cfg, algo, model)
         settings = SelfPlaySettings.from_config(cfg.selfplay)
-        self.env, self.worlds = build_env(cfg, algo, settings, env_seed)
+        env, self.worlds = build_env(cfg, algo, settings, env_seed)
         self.steps_per_world = algo.frames_per_batch // algo.num_envs
-        self.n_agents = sum(len(agents) for agents in self.env.group_map.values())
-        self.train_groups = resolve_train_groups(cfg, self.env)
-        self.learners = {
-            g: GroupLearner(self.env, g, model, algo, device=cfg.device) for g in self.env.group_map
-        }
+        self.n_agents = sum(len(agents) for agents in env.group_map.values())
+        self.train_groups = resolve_train_groups(cfg, env)
+        self.learners = {g: GroupLearner(env, g, model, algo, device=cfg.device) for g in env.group_map}
         policies = {g: learner.policy for g, learner in self.learners.items()}
         self.task = make_task(cfg.env)
         context = SelfPlayContext(
-            group_sizes={g: len(agents) for g, agents in self.env.group_map.items()},
+            group_sizes={g: len(agents) for g, agents in env.group_map.items()},
             num_envs=self.worlds,
             episode_length=cfg.env.get("max_cycles"),
             run_dir=run.path,
@@ -212,7 +212,7 @@ class Training:
                 algo.frames_per_batch,
             )
         policy = collection_policy(policies, self.selfplay)
-        self.stats = EpisodeStats.for_env(self.env, self.task)
+        self.stats = EpisodeStats.for_env(env, self.task)
         # the episodes behind each row's means: RLlib's metrics_smoothing_episodes
         self.recent = deque(maxlen=cfg.metrics_smoothing_episodes)
         # env_steps: the budget's (the baseline's worlds); extra_env_steps: equal_learning's other worlds
@@ -229,7 +229,7 @@ class Training:
         self.config = OmegaConf.to_container(cfg, resolve=True)  # what ran, derived values included
         self.loggers = [CSVLogger(run.metrics, run.path)] + _extra_loggers(cfg, self.config, run.path, saved)
         self.collector = BatchCollector(
-            self.env,
+            env,
             cfg.env,
             policy,
             frames_per_batch=self.worlds * self.steps_per_world,

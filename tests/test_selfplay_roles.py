@@ -237,6 +237,19 @@ def test_a_draw_evicted_before_the_checkpoint_still_plays_after_resume(tmp_path)
     assert torch.equal(actor2.frozen, state["frozen"])
 
 
+def test_the_checkpoint_keeps_the_gates_rewards_once_and_an_older_ones_rewards_still_load(tmp_path):
+    env, learners, actor, sp, batches = setup(node(Teammates, frozen_share=0.4), tmp_path)
+    sp.start(iteration=0)
+    sp.after_collection(1, next(batches))
+    state = sp.state_dict()
+    assert "rewards" not in state and len(state["gate_reward"]["rewards"]) == 1
+    # a checkpoint from before selfplay.reward: the batch rewards were the gate's, under "rewards"
+    old = {**{k: v for k, v in state.items() if k != "gate_reward"}, "rewards": [1.5, 2.5]}
+    *_, resumed, _ = setup(node(Teammates, frozen_share=0.4), tmp_path)
+    resumed.load_state_dict(old)
+    assert resumed.reward.score(actor.current) == 2.5  # reward_window=1: the last batch's
+
+
 def test_equal_learning_worlds_give_the_current_policy_the_whole_groups_agent_steps():
     # map 45 with ppo_fast: 8 worlds of 25 predators; teammates freeze 5 a world, opponents 2 worlds of 10
     assert Teammates(frozen_share=0.2).equal_learning_worlds(8, 25) == 10  # 10 x 20 = 8 x 25

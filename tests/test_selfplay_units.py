@@ -230,3 +230,17 @@ def test_gate_rewards_read_the_batch_the_smoothed_episodes_or_fail_naming_the_ch
     assert again.score(net) == 35.0 and reward_node("window")["_target_"] == "marl_sp.selfplay.WindowReward"
     with pytest.raises(ValueError, match=r"selfplay.reward.iterations=0: must be an integer >= 1"):
         WindowReward(iterations=0)
+
+
+def test_selfplay_none_is_an_empty_selfplays_whose_calls_do_nothing(tmp_path):
+    from marl_sp.selfplay import SelfPlayContext, SelfPlaySettings, make_selfplay
+
+    context = SelfPlayContext({"predator": 5, "prey": 10}, num_envs=4, episode_length=None, run_dir=tmp_path)
+    selfplay = make_selfplay(SelfPlaySettings(), {}, context)  # no policies, no episode length: none needed
+    assert len(selfplay) == 0
+    selfplay.start(0)
+    assert selfplay.observe(1, None, []) == {} and selfplay.state_dict() == {}
+    selfplay.after_update(1)
+    selfplay.load_state_dict({})
+    selfplay.after_checkpoint()
+    assert list(tmp_path.iterdir()) == [], "nothing written"

@@ -39,7 +39,7 @@ REWARDS = {
 
 @dataclass
 class RewardContext:
-    """What a gate reward may need from the run, handed over by ``make_selfplay``."""
+    """What a gate reward may need from the run, handed over by ``SelfPlay`` from its ``SelfPlayContext``."""
 
     group: str
     reward_window: int = 1
