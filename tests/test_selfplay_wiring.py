@@ -75,7 +75,10 @@ def test_each_role_is_its_own_class_chosen_by_target(make_cfg, tmp_path, role, c
     [
         (["selfplay.reward_window=0"], r"selfplay\.reward_window=0: must be an integer >= 1"),
         (["selfplay.size=ten"], r"selfplay\.size='ten': must be an integer or null"),
-        (["+selfplay.menagerie_size=3"], r"selfplay\.menagerie_size: unknown key; choices: \['gate'"),
+        (
+            ["+selfplay.menagerie_size=3"],
+            r"selfplay\.menagerie_size: unknown key; choices: \['equal_learning', 'gate'",
+        ),
         (["selfplay.groups=[predator,predator]"], r"must name each group once"),
         (["selfplay.role.name=restart"], r"selfplay\.role\.name='restart': Teammates is role 'teammates'"),
         (
