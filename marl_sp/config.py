@@ -26,6 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from marl_sp.building import build, check_node, check_range, check_targets, check_value
 from marl_sp.envs import check_env_config, make_env
+from marl_sp.ppo import PPOSettings
 from marl_sp.schemas import RunSettings, check_schemas
 from marl_sp.selfplay.roles import upgrade_role_config
 from marl_sp.selfplay.selfplay import SelfPlaySettings
@@ -34,10 +35,10 @@ from marl_sp.selfplay.selfplay import SelfPlaySettings
 HYDRA_KEYS = ("_args_", "_partial_", "_convert_", "_recursive_")
 
 
-def check_config(cfg: DictConfig) -> None:
+def check_config(cfg: DictConfig) -> PPOSettings:
     """Before anything is built: the targets of every group; the keys against the schemas (again: Hydra
     adds a key given with ``+`` whatever the schema, and never saw a stored configuration); the ranges; the
-    checks across keys."""
+    checks across keys. Returns the algo settings it builds on the way, for the run to use."""
     check_targets(cfg)
     check_schemas(cfg)
     top = {f.name: cfg.get(f.name) for f in fields(RunSettings)}
@@ -46,9 +47,11 @@ def check_config(cfg: DictConfig) -> None:
     if cfg.get("logger") is not None and cfg.logger.get("_target_"):  # no schema: the caller passes some keys
         check_node(cfg.logger, _target(cfg.logger), "logger.")
     build(cfg.model)  # settings only: their ranges, before any env or network exists
-    check_budget(cfg.total_env_steps, build(cfg.algo).frames_per_batch)
+    algo = build(cfg.algo)
+    check_budget(cfg.total_env_steps, algo.frames_per_batch)
     check_env(cfg.env)
     check_selfplay_config(cfg.selfplay)
+    return algo
 
 
 def check_budget(total_env_steps: int, frames_per_batch: int) -> None:

@@ -80,8 +80,8 @@ def test_rejected_candidates_are_kept_and_a_resume_drops_those_after_its_checkpo
     from marl_sp.envs import make_env
     from marl_sp.models import MLP
     from marl_sp.ppo import GroupLearner, PPOSettings
-    from marl_sp.selfplay import MaxRewardGate, SelfPlay, SelfPlayActor, Teammates, UniformSampler
-    from marl_sp.selfplay.rewards import RewardContext
+    from marl_sp.selfplay import SelfPlay, SelfPlayActor
+    from marl_sp.selfplay.selfplay import SelfPlayContext, SelfPlaySettings
 
     torch.manual_seed(0)
     env = make_env("adversarial_pursuit", num_envs=1, map_size=20, max_cycles=100)
@@ -90,22 +90,18 @@ def test_rejected_candidates_are_kept_and_a_resume_drops_those_after_its_checkpo
     actors = {g: p.actor for g, p in policies.items()}
 
     def selfplay() -> SelfPlay:
-        return SelfPlay(
-            "predator",
-            SelfPlayActor("predator", policies["predator"]),
+        settings = SelfPlaySettings(
+            name="test",
+            groups=["predator"],
             size=1,
-            gate=MaxRewardGate(),
-            sampler=UniformSampler(),
-            role=Teammates(),
-            num_envs=1,
-            n_agents=5,
-            episode_length=100,
-            directory=tmp_path / "menagerie" / "predator",
-            log_path=tmp_path / "menagerie.jsonl",
-            context=RewardContext("predator", policies=actors),
-            run_dir=tmp_path,
-            candidates=CandidateArchive(tmp_path / "candidates" / "predator", tmp_path),
+            gate={"_target_": "marl_sp.selfplay.MaxRewardGate"},
+            sampler={"_target_": "marl_sp.selfplay.UniformSampler"},
+            role={"_target_": "marl_sp.selfplay.Teammates"},
+            keep_candidates=True,
         )
+        sizes = {g: len(agents) for g, agents in env.group_map.items()}
+        context = SelfPlayContext(sizes, num_envs=1, episode_length=100, run_dir=tmp_path, actors=actors)
+        return SelfPlay("predator", SelfPlayActor("predator", policies["predator"]), settings, context)
 
     def batch(reward: float) -> TensorDict:
         rewards = TensorDict({"reward": torch.full((2, 5, 1), reward / 100)}, [2, 5])
