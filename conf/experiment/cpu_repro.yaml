@@ -12,7 +12,8 @@ env:
   map_size: 45
 total_env_steps: 120000
 # The paper's schedule: one candidate per 4,000 env steps (4 iterations of ppo_fast's 1,000), so that a
-# menagerie of 10 spans 40,000 env steps. The gate scores each candidate by 16 seeded evaluation episodes:
+# menagerie of 10 spans 40,000 env steps; iterations of 4,000 env steps took twice the env steps to hunt
+# (docs/speed.md, "The study's schedule"). The gate scores each candidate by 16 seeded evaluation episodes:
 # benchmarks/bench_gate_accuracy.py found the 100-episode window (50 iterations here) judging the last 50
 # iterations' trend rather than the candidate, and 16 episodes the most accurate per env step (README).
 # Equal learning: with 5 of the 25 predators frozen, the current policy acts in 20 agents' worth of steps.
