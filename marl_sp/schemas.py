@@ -35,31 +35,15 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException, ValidationError
 
 from marl_sp import CONF_DIR
-from marl_sp.building import _describe, check_range, check_value
+from marl_sp.building import TARGETS, _describe, check_range, check_value
 from marl_sp.selfplay.selfplay import SelfPlaySettings
 
 #: The classes config groups choose by ``_target_`` (``algo``, ``model``, ``selfplay/gate``, ``/sampler``,
 #: ``/role``, ``/reward``): each has a schema, which each choice's YAML names first in its defaults list.
-SCHEMA_TARGETS = (
-    "marl_sp.ppo.PPOSettings",
-    "marl_sp.models.MLP",
-    "marl_sp.models.CNN",
-    "marl_sp.selfplay.FIFOGate",
-    "marl_sp.selfplay.MaxRewardGate",
-    "marl_sp.selfplay.RewardMarginGate",
-    "marl_sp.selfplay.UniformSampler",
-    "marl_sp.selfplay.LatestSampler",
-    "marl_sp.selfplay.LatestRatioSampler",
-    "marl_sp.selfplay.DeltaUniformSampler",
-    "marl_sp.selfplay.PFSPSampler",
-    "marl_sp.selfplay.Teammates",
-    "marl_sp.selfplay.Opponents",
-    "marl_sp.selfplay.Restart",
-    "marl_sp.selfplay.BatchReward",
-    "marl_sp.selfplay.SmoothedReward",
-    "marl_sp.selfplay.WindowReward",
-    "marl_sp.selfplay.EvaluationReward",
-)
+#: Every buildable target but these: the env factory's and the logger's keys pass through or come from the
+#: trainer, and the role of old checkpoints is upgraded before it is checked.
+NO_SCHEMA = ("marl_sp.envs.make_env", "marl_sp.loggers.WandbLogger", "marl_sp.selfplay.Role")
+SCHEMA_TARGETS = tuple(t for t in TARGETS if t not in NO_SCHEMA)
 #: The groups of the primary config, ``Any`` in its schema: each holds its choice's node (typed by the
 #: choice's own schema, where it has one).
 GROUPS = ("algo", "env", "model", "selfplay", "logger")
