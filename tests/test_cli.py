@@ -15,9 +15,10 @@ BIN = Path(sys.executable).parent
     "script, expected",
     [
         ("marl-sp-train", "selfplay: max_reward, naive, none"),
-        ("marl-sp-rollout", "== Configuration groups =="),
-        ("marl-sp-report", "--threshold-hits"),
-        ("marl-sp-evaluate", "--no-references"),
+        # the other entry points in the slow set (make test at most 90 s): each is a fresh interpreter
+        pytest.param("marl-sp-rollout", "== Configuration groups ==", marks=pytest.mark.slow),
+        pytest.param("marl-sp-report", "--threshold-hits", marks=pytest.mark.slow),
+        pytest.param("marl-sp-evaluate", "--no-references", marks=pytest.mark.slow),
     ],
 )
 def test_entry_points_run_outside_the_repository(tmp_path, script, expected):

@@ -89,7 +89,7 @@ def test_groups_follow_agent_name_prefixes():
         # 250 steps on 100-step episodes: two auto-resets, state included
         ("adversarial_pursuit", dict(map_size=20, max_cycles=100), 250, True),
         # agents die one by one here (masks, dead agents' zero observations, ids that shift)
-        ("combined_arms", dict(map_size=16, max_cycles=200), 450, False),
+        pytest.param("combined_arms", dict(map_size=16, max_cycles=200), 450, False, marks=pytest.mark.slow),
     ],
 )
 def test_native_and_pettingzoo_backends_agree_step_by_step(name, kwargs, steps, return_state):

@@ -158,6 +158,7 @@ def test_cross_play_diagonal_equals_each_runs_own_match(tmp_path):
     assert min(greedy) > max(rand), "the scripted greedy predator must out-hit random play"
 
 
+@pytest.mark.slow  # make test at most 90 s; the workers' own test (test_selfplay_workers.py) stays fast
 def test_two_collector_workers_train_like_one(make_cfg, tmp_path):
     from conftest import TINY
 

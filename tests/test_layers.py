@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import marl_sp
 
 PACKAGE = Path(marl_sp.__file__).resolve().parent
@@ -130,6 +132,7 @@ sys.exit(1 if failed else 0)
 """
 
 
+@pytest.mark.slow  # make test at most 90 s; the import graph's test stays fast
 def test_every_module_imports_alone():
     done = subprocess.run(
         [sys.executable, "-c", IMPORT_ALONE, *MODULES], capture_output=True, text=True, timeout=120

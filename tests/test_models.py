@@ -37,7 +37,7 @@ def test_bad_cnn_settings_are_refused_naming_the_value():
         CNN().actor((18,), 5)
 
 
-@pytest.mark.parametrize("model", ["cnn", "cnn_padded"])
+@pytest.mark.parametrize("model", ["cnn", pytest.param("cnn_padded", marks=pytest.mark.slow)])
 def test_both_cnns_train(make_cfg, tmp_path, model):
     train(make_cfg(*TINY, f"model={model}", "total_env_steps=200"), tmp_path)
     with (tmp_path / "metrics.csv").open() as f:

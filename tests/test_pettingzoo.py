@@ -64,6 +64,7 @@ def test_each_mpe_config_trains_and_its_policies_play(make_cfg, tmp_path, env_co
     assert len(records) == 2 and set(records[0]) >= {f"{g}/team_return" for g in env.group_map}
 
 
+@pytest.mark.slow  # make test at most 90 s; the step-by-step agreement (test_envs.py) stays fast
 def test_adversarial_pursuit_trains_the_same_through_either_backend(make_cfg, tmp_path):
     # same env step for step, same seeds: the same training run, metric for metric (in lockstep: the
     # PettingZoo backend does not stagger its worlds); two iterations of 2 worlds x 50 steps, half smoke's
@@ -149,7 +150,8 @@ def replay(events: list[dict]) -> list[int]:
 
 
 @pytest.mark.parametrize(
-    "env_config, group", [("simple_tag", "adversary"), ("simple_spread_continuous", "agent")]
+    "env_config, group",
+    [pytest.param("simple_tag", "adversary", marks=pytest.mark.slow), ("simple_spread_continuous", "agent")],
 )
 def test_max_reward_selfplay_trains_on_mpe_and_its_menagerie_log_replays(
     make_cfg, tmp_path, env_config, group

@@ -429,6 +429,7 @@ def test_a_budget_of_part_of_an_iteration_is_rounded_up_with_a_warning(make_cfg)
         check_config(make_cfg(*TINY, "total_env_steps=300"))
 
 
+@pytest.mark.slow  # make test at most 90 s; the schema's refusal below runs the same path in the fast set
 def test_a_refused_setting_prints_its_one_line_not_a_traceback(tmp_path):
     args = (*TINY, "algo.max_grad_norm=-0.5", f"hydra.run.dir={tmp_path}")
     result = run_cli(*args, HYDRA_FULL_ERROR="0")
