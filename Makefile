@@ -119,7 +119,7 @@ rllib: install  ## ppo_rllib on map 45 for 40k env steps, baseline (SELFPLAY=max
 # episodes each (half the gate's 16: the 5-hour budget), two runs at a time, one thread each; a run whose
 # candidates.csv is complete is skipped.
 candidates = printf '%s\n' $(1)/*selfplay=max_reward* | \
-	xargs -d '\n' -P 2 -n 1 env OMP_NUM_THREADS=1 $(PY) -m marl_sp.evaluate candidates --episodes 8
+	xargs -d '\n' -P 2 -n 1 env OMP_NUM_THREADS=1 $(PY) -m marl_sp.evaluate candidates --episodes 8 --worlds 8
 
 reproduce: install  ## the paper's comparison at CPU scale, into outputs/cpu_repro (make publish: into docs/results)
 	$(PY) -m marl_sp.train -m experiment=cpu_repro hydra.sweep.dir=$(REPRO_DIR)

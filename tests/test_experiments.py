@@ -293,3 +293,30 @@ def test_the_sweep_parent_on_a_signal_stops_its_jobs_then_says_what_became_of_ea
     assert not stop_file.exists()
     with pytest.raises(SystemExit):
         outcomes.on_multirun_end(config)
+
+
+@pytest.mark.parametrize("preset", ["cpu_repro", "size_study", "role_pilot", "paper", "rllib_cpu", "smoke"])
+def test_every_job_of_a_preset_sweep_composes_and_passes_the_start_up_checks(preset):
+    """Each scheme and setting a preset's sweep runs (its ``hydra.sweeper.params``, every value of each) with
+    that preset, composed and checked as its job would be: a preset that only composes with the default
+    scheme would fail hours into a study."""
+    from hydra import compose, initialize_config_dir
+
+    from marl_sp import CONF_DIR
+    from marl_sp.config import check_config
+    from marl_sp.schemas import compose as compose_checked
+    from marl_sp.schemas import register
+
+    register()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        params = compose("config", [f"experiment={preset}"], return_hydra_config=True).hydra.sweeper.params
+    choices = {k: str(v).split(",") for k, v in (params or {}).items() if k != "seed"}
+    jobs = [[]]
+    for key, values in choices.items():
+        jobs = [[*job, f"{key}={v}"] for job in jobs for v in values]
+    for job in jobs:
+        cfg = compose_checked("config", [f"experiment={preset}", *job])
+        check_config(cfg)
+        if preset in ("cpu_repro", "size_study") and cfg.selfplay.name != "none":
+            assert cfg.selfplay.reward._target_ == "marl_sp.selfplay.EvaluationReward", job
+            assert (cfg.selfplay.reward.episodes, cfg.selfplay.equal_learning) == (16, True), job

@@ -1,16 +1,18 @@
 # @package _global_
-# The paper's comparison at CPU scale (docs/results): map 45, ppo_fast, 10 seeds x 3 schemes, 120k env steps
+# The paper's comparison at CPU scale (docs/results): map 45, ppo_fast, 10 seeds x 3 schemes, 100k env steps
 # per run, self-play on the predators with the snapshot playing as teammates (the role pilot's choice,
-# docs/results/README.md). The budget: the role pilot's curves have the baseline's hits level off from about
-# 75k env steps and peak near 110k, and 120k is the most that keeps `make reproduce` within 5 hours on the
-# 2-core machine with the gate's evaluation episodes (140k would take about 5.6 h). Two runs at a time, one
-# core each; how long that takes (estimated): docs/speed.md, "How long things take".
+# docs/results/README.md). The budget: the baseline's per-iteration hits plateau from about 30k env steps
+# (docs/speed.md, "The study's schedule": 1,300-2,500 from 28k to 50k in seeds 0-1), the role pilot's
+# smoothed ones level off from 75k; and 100k keeps `make reproduce` within 5 hours on the 2-core machine with
+# the gate's evaluation episodes (120k: about 5.0 h, 140k: 5.6 h, estimated). Two runs at a time, one core
+# each; how long that takes (estimated): docs/speed.md, "How long things take".
 # python -m marl_sp.train -m experiment=cpu_repro   (or: make reproduce; run again after a kill to resume)
 defaults:
   - override /hydra/launcher: local
+  - override /selfplay/reward: evaluation
 env:
   map_size: 45
-total_env_steps: 120000
+total_env_steps: 100000
 # The paper's schedule: one candidate per 4,000 env steps (4 iterations of ppo_fast's 1,000), so that a
 # menagerie of 10 spans 40,000 env steps; iterations of 4,000 env steps took twice the env steps to hunt
 # (docs/speed.md, "The study's schedule"). The gate scores each candidate by 16 seeded evaluation episodes:
@@ -28,9 +30,8 @@ selfplay:
   gate_every: 4
   keep_candidates: true
   reward:
-    _target_: marl_sp.selfplay.EvaluationReward
     episodes: 16
-    worlds: 8
+    worlds: 16                # all 16 at once: 15% less time a decision than 8 worlds of 2 (measured)
 checkpoint_every: 10
 progress: false
 torch_threads: 1
