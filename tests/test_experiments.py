@@ -268,6 +268,7 @@ def test_a_signal_to_the_sweep_stops_every_job_cleanly_and_the_same_sweep_finish
     assert all(done(sweep_dir, seed) == list(range(1, 9)) for seed in (0, 1, 2))
 
 
+@pytest.mark.slow  # make test at most 90 s, like the other signal-to-a-sweep tests
 def test_the_sweep_parent_on_a_signal_stops_its_jobs_then_says_what_became_of_each(
     make_cfg, tmp_path, capsys
 ):

@@ -151,8 +151,10 @@ def replay(events: list[dict]) -> list[int]:
 
 @pytest.mark.parametrize(
     "env_config, group",
-    [pytest.param("simple_tag", "adversary", marks=pytest.mark.slow), ("simple_spread_continuous", "agent")],
+    # in the slow set (make test at most 90 s); each MPE config's own training test stays fast
+    [pytest.param("simple_tag", "adversary"), pytest.param("simple_spread_continuous", "agent")],
 )
+@pytest.mark.slow
 def test_max_reward_selfplay_trains_on_mpe_and_its_menagerie_log_replays(
     make_cfg, tmp_path, env_config, group
 ):

@@ -438,6 +438,7 @@ def test_gate_csv_counts_match_the_menagerie_logs(tmp_path: Path) -> None:
         assert int(row["admits_after_first_reject"]) == later  # 0: the menagerie froze at its first reject
 
 
+@pytest.mark.slow  # make test at most 90 s; the report's own tests on synthetic sweeps stay fast
 def test_a_real_smoke_sweep_reports_statistics_and_gate(make_cfg, tmp_path: Path) -> None:
     """Two real smoke runs (the baseline and max-reward) through the whole report."""
     from marl_sp.train import train

@@ -22,6 +22,7 @@ from marl_sp.train import train
 NUM_ENVS, T = 4, 10
 
 
+@pytest.mark.slow  # make test at most 90 s; the frozen mask in one process (test_selfplay_roles) stays fast
 def test_workers_play_the_main_process_mask_with_the_snapshots_weights(make_cfg):
     torch.manual_seed(0)
     cfg = make_cfg(*TINY)

@@ -145,8 +145,16 @@ def link(target: str):
     "name, spoil, why",
     [
         ("metrics.csv", link("/dev/zero"), "metrics.csv is a link out of"),
-        ("metrics.csv", sparse, f"metrics.csv holds {20 * 2**30} bytes, more than"),
-        ("menagerie.jsonl", link("/dev/urandom"), "menagerie.jsonl is a link out of"),
+        # two in the slow set (make test at most 90 s): a link out and a non-regular file stay fast
+        pytest.param(
+            "metrics.csv", sparse, f"metrics.csv holds {20 * 2**30} bytes, more than", marks=pytest.mark.slow
+        ),
+        pytest.param(
+            "menagerie.jsonl",
+            link("/dev/urandom"),
+            "menagerie.jsonl is a link out of",
+            marks=pytest.mark.slow,
+        ),
         ("menagerie.jsonl", fifo, "menagerie.jsonl is not a regular file"),
     ],
     ids=["metrics_dev_zero", "metrics_sparse_20GB", "menagerie_dev_urandom", "menagerie_fifo"],

@@ -250,6 +250,7 @@ def test_the_time_limit_is_bootstrapped_or_terminal_as_asked(time_limit):
         assert (target - reward).abs().min() > 1e-6
 
 
+@pytest.mark.slow  # make test at most 90 s; the update-level equality (above) stays fast
 def test_a_run_whose_actor_and_critic_descend_apart_logs_what_a_sequential_run_logs(make_cfg, tmp_path):
     from conftest import TINY
 
