@@ -33,7 +33,6 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from marl_sp import evidence
 from marl_sp.building import build, check_targets
-from marl_sp.config import check_stored, check_uninterpolated
 from marl_sp.envs import MAGENT_ENVS
 from marl_sp.envs.tasks import CrossPlay, Task, make_task
 from marl_sp.episodes import play
@@ -54,6 +53,7 @@ from marl_sp.run import (
 from marl_sp.runs import Run, find_runs, usable_runs
 from marl_sp.selfplay.menagerie import CandidateArchive
 from marl_sp.selfplay.rewards import REWARDS, EvaluationReward, RewardContext, reward_node
+from marl_sp.stored import check_stored, check_uninterpolated
 
 
 def load_policies(run_dir: str | Path, env, device: str = "cpu") -> dict:

@@ -1,6 +1,6 @@
 """Finding runs: the run dirs that ``report``, ``evaluate`` and a sweep's parent read, each with its status
 judged (complete, incomplete, crashed, running, unreadable), its stored configuration checked
-(``marl_sp.config.check_stored_config``) and its metrics, labelled by what varies among them.
+(``marl_sp.stored.check_stored_config``) and its metrics, labelled by what varies among them.
 
 A run dir may come from someone else: everything here is read through ``marl_sp.run``'s bounded readers,
 and a run with a malformed file is listed as unreadable, with the ``RunDirError`` naming it, beside the
@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 
-from marl_sp.config import check_stored_config
 from marl_sp.run import (
     LAST,
     MAX_LOG_BYTES,
@@ -31,6 +30,7 @@ from marl_sp.run import (
     read_events,
     read_file,
 )
+from marl_sp.stored import check_stored_config
 
 
 @dataclass

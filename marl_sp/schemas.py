@@ -8,7 +8,7 @@ config's as ``config_schema`` (first in ``conf/config.yaml``'s defaults list) an
 ``<Class>_schema``, which each choice of its group lists first in its defaults, at its own package
 (``conf/algo/ppo_fast.yaml``: ``- /PPOSettings_schema@_here_``). They are stored outside the groups, so
 that ``--help`` lists only the groups' choices. Env configs have none (their keys pass through to
-the env, whose keywords ``config.check_env`` checks), nor has ``logger`` (``WandbLogger`` takes its run's
+the env, whose keywords ``envs.check_env_config`` checks), nor has ``logger`` (``WandbLogger`` takes its run's
 keys from the trainer) or ``selfplay=none`` (the baseline has none of a scheme's keys).
 
 ``check_schemas`` applies the same schemas where Hydra's composition does not: keys added with ``+``

@@ -34,12 +34,13 @@ from tqdm import tqdm
 from marl_sp import CONF_DIR, sweep
 from marl_sp.building import build
 from marl_sp.collect import BatchCollector
-from marl_sp.config import check_config, check_selfplay, resolve_train_groups, resumed_config
+from marl_sp.config import check_config, check_selfplay_groups, resolve_train_groups
 from marl_sp.envs.stats import EpisodeStats, mean_records
 from marl_sp.envs.tasks import ENDED, EPISODES, Task, make_task
 from marl_sp.loggers import CSVLogger
 from marl_sp.models import ModelFactory
 from marl_sp.ppo import GroupLearner, PPOSettings, as_fragments
+from marl_sp.resume import resumed_config
 from marl_sp.run import EXIT_STOPPED, LockLost, RunDir, write_text
 from marl_sp.schemas import compose, register
 from marl_sp.selfplay.selfplay import (
@@ -207,7 +208,7 @@ class Training:
             task=self.task,
         )
         self.selfplay = make_selfplay(settings, policies, context)
-        check_selfplay(cfg, self.selfplay, self.train_groups)
+        check_selfplay_groups(list(self.selfplay), self.train_groups)
         if self.worlds > algo.num_envs:
             limit_learning(
                 self.learners,

@@ -9,7 +9,7 @@ from conftest import TINY
 from tensordict.nn import TensorDictSequential
 
 from marl_sp.building import build
-from marl_sp.config import check_config, check_selfplay
+from marl_sp.config import check_config, check_selfplay_groups
 from marl_sp.envs import make_env
 from marl_sp.models import MLP
 from marl_sp.ppo import GroupLearner, PPOSettings
@@ -68,7 +68,7 @@ def test_collection_policy_refuses_a_selfplay_built_over_other_policies(make_cfg
 def test_each_role_is_its_own_class_chosen_by_target(make_cfg, tmp_path, role, cls):
     cfg, *_, selfplay = build_selfplay(make_cfg, tmp_path, f"selfplay/role={role}", "collector.num_workers=2")
     assert type(build(cfg.selfplay.role)) is cls and type(selfplay["predator"].role) is cls
-    check_selfplay(cfg, selfplay, ["predator", "prey"])  # every role works with collector workers
+    check_selfplay_groups(list(selfplay), ["predator", "prey"])  # every role works with collector workers
 
 
 @pytest.mark.parametrize(
@@ -101,7 +101,7 @@ def test_the_schemes_own_keys_are_checked_at_start_up(make_cfg, overrides, messa
 def test_a_checkpoint_from_before_roles_were_classes_resumes_with_its_role(make_cfg, role, cls):
     from omegaconf import OmegaConf
 
-    from marl_sp.config import resumed_config
+    from marl_sp.resume import resumed_config
 
     saved = OmegaConf.to_container(make_cfg(*TINY, "selfplay=naive"), resolve=True)
     saved["selfplay"]["role"] = {
@@ -147,7 +147,7 @@ def test_the_evaluation_reward_gates_every_gate_every_iterations(make_cfg, tmp_p
 def test_a_checkpoint_from_before_stagger_smoothing_and_gate_rewards_resumes_as_it_ran(make_cfg):
     from omegaconf import OmegaConf
 
-    from marl_sp.config import resumed_config
+    from marl_sp.resume import resumed_config
 
     saved = OmegaConf.to_container(make_cfg(*TINY, "selfplay=max_reward"), resolve=True)
     for node, key in ((saved, "metrics_smoothing_episodes"), (saved["env"], "stagger")):

@@ -405,7 +405,7 @@ def test_bad_overrides_fail_at_start_up_naming_the_value(make_cfg, tmp_path, ove
 def test_a_stored_config_is_held_to_the_schemas_on_resume(make_cfg, key, value, message):
     from omegaconf import OmegaConf
 
-    from marl_sp.config import resumed_config
+    from marl_sp.resume import resumed_config
 
     saved = OmegaConf.create(OmegaConf.to_container(make_cfg(*TINY, "selfplay=naive"), resolve=True))
     OmegaConf.update(saved, key, value)  # Hydra never composed it: the start-up checks apply the schemas

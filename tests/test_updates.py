@@ -210,7 +210,7 @@ def test_training_runs_on_cuda_with_the_updates_in_this_process(make_cfg, tmp_pa
 
 
 def test_parallel_updates_true_is_refused_on_cuda_and_a_bad_value_named(make_cfg):
-    from marl_sp.config import RunSettings
+    from marl_sp.schemas import RunSettings
 
     with pytest.raises(ValueError, match="parallel_updates='sometimes': choices are auto, true, false"):
         RunSettings(parallel_updates="sometimes")

@@ -12,6 +12,7 @@ from typing import Any
 import torch
 from torchrl.envs import EnvBase
 
+from marl_sp.building import check_node, check_range, check_value
 from marl_sp.envs.magent import MAGENT_ENVS, MAgentEnv, check_magent_config
 from marl_sp.envs.pettingzoo import (
     PETTINGZOO_ENVS,
@@ -49,10 +50,15 @@ def check_env_name(name: str, backend: str) -> None:
 
 
 def check_env_config(env: Mapping[str, Any]) -> None:
-    """The env group's own checks, before any env is made (``marl_sp.config.check_env`` calls them after
-    ``make_env``'s keys): the backend and env name, then the env's keywords, a MAgent2 env's on the native
-    backend (``check_magent_config``; the stock wrapper's keywords are MAgent2's too, and the env names any
-    it does not take), any other's as PettingZoo's (``check_pettingzoo_config``)."""
+    """The env group's checks, before any env is made (the group has no schema: its keys pass through to the
+    env): ``make_env``'s own keys and the episode length, the backend and env name, then the env's keywords,
+    a MAgent2 env's on the native backend (``check_magent_config``; the stock wrapper's keywords are
+    MAgent2's too, and the env names any it does not take), any other's as PettingZoo's
+    (``check_pettingzoo_config``)."""
+    check_node(env, make_env, "env.")
+    if env.get("max_cycles") is not None:
+        check_value("env.max_cycles", env["max_cycles"], int)
+        check_range("env.max_cycles", env["max_cycles"], 1)
     backend = env.get("backend", "magent")
     check_env_name(env.get("name"), backend)
     if env["name"] not in MAGENT_ENVS:

@@ -265,14 +265,22 @@ class SelfPlaySettings:
         if not self.groups:
             return
         self.reward = reward_node(self.reward)  # a bad name fails here, naming the choices
-        if not isinstance(self.equal_learning, bool):
-            raise ValueError(f"selfplay.equal_learning={self.equal_learning!r}: must be true or false")
+        for key in ("equal_learning", "keep_candidates"):
+            if not isinstance(getattr(self, key), bool):
+                raise ValueError(f"selfplay.{key}={getattr(self, key)!r}: must be true or false")
         for key in ("size", "reward_window", "gate_every"):
             value = getattr(self, key)
             if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
                 raise ValueError(f"selfplay.{key}={value!r}: must be an integer >= 1")
-        if not isinstance(self.keep_candidates, bool):
-            raise ValueError(f"selfplay.keep_candidates={self.keep_candidates!r}: must be true or false")
+
+    def check_parts(self) -> None:
+        """The ranges of the gate, sampler, role and reward the scheme names, built as settings alone (their
+        types are the schemas'), before any env or network exists."""
+        if not self.groups:
+            return
+        for part in (self.gate, self.sampler, self.role, self.reward):
+            if part is not None:
+                build(OmegaConf.create(part))
 
     @classmethod
     def from_config(cls, node: Mapping[str, Any]) -> SelfPlaySettings:
