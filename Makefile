@@ -145,7 +145,17 @@ report: install  ## rebuild every table, CSV and figure of docs/results from its
 # The menagerie-size study (conf/experiment/size_study.yaml; how long: docs/speed.md, "How long things take"), its candidates
 # evaluated again and its report, into $(SIZE_DIR); run again after a kill: it finishes the stopped jobs and
 # skips the complete ones.
+# Its size-10 runs are the main study's max-reward runs of seeds 0-4 (the same configuration: a test checks
+# it), copied in where complete, so that the sweep finds them done and skips them.
 size-study: install  ## max-reward at menagerie sizes 1, 3, 10, 30 x 5 seeds, into outputs/size_study (make publish-size: into docs/results/size)
+	@for seed in 0 1 2 3 4; do \
+		main="$(REPRO_DIR)/experiment=cpu_repro,seed=$$seed,selfplay=max_reward"; \
+		size="$(SIZE_DIR)/experiment=size_study,seed=$$seed,selfplay.size=10,selfplay=max_reward"; \
+		if [ ! -e "$$size" ] && grep -qs '"state": "complete"' "$$main/run.json"; then \
+			mkdir -p "$(SIZE_DIR)" && cp -r "$$main" "$$size.partial" && mv "$$size.partial" "$$size" && \
+			echo "size 10, seed $$seed: the main study's run ($$main)"; \
+		fi; \
+	done
 	$(PY) -m marl_sp.train -m experiment=size_study hydra.sweep.dir=$(SIZE_DIR)
 	$(call candidates,$(SIZE_DIR))
 	$(PY) -m marl_sp.report $(SIZE_DIR) --out $(SIZE_DIR)/report

@@ -321,3 +321,22 @@ def test_every_job_of_a_preset_sweep_composes_and_passes_the_start_up_checks(pre
         if preset in ("cpu_repro", "size_study") and cfg.selfplay.name != "none":
             assert cfg.selfplay.reward._target_ == "marl_sp.selfplay.EvaluationReward", job
             assert (cfg.selfplay.reward.episodes, cfg.selfplay.equal_learning) == (16, True), job
+
+
+def test_the_size_studys_size_10_jobs_are_the_main_studys_max_reward_runs():
+    """``make size-study`` copies the main study's max-reward runs in as its size-10 runs and the sweep skips
+    them as done: that holds only while the two presets compose to the same configuration for those jobs
+    (a run dir continues only the run it holds)."""
+    from marl_sp.schemas import compose, register
+
+    register()
+    for seed in (0, 4):
+        main = compose("config", ["experiment=cpu_repro", f"seed={seed}", "selfplay=max_reward"])
+        size = compose(
+            "config", ["experiment=size_study", f"seed={seed}", "selfplay=max_reward", "selfplay.size=10"]
+        )
+        assert OmegaConf.to_container(main, resolve=True) == OmegaConf.to_container(size, resolve=True)
+        other = compose(
+            "config", ["experiment=size_study", f"seed={seed}", "selfplay=max_reward", "selfplay.size=3"]
+        )
+        assert OmegaConf.to_container(other, resolve=True) != OmegaConf.to_container(main, resolve=True)

@@ -23,7 +23,7 @@ total_env_steps: 100000
 # learn from the first 8 worlds only. The extra worlds' 250 env steps an iteration are self-play's overhead
 # (extra_env_steps), like the gate's evaluation episodes.
 # Every gated candidate is kept, with the prey it was evaluated against (1.55 MB each, 54 MB a self-play run;
-# docs/usage.md), for `python -m marl_sp.evaluate candidates`: the gate's scores against an independent
+# docs/selfplay.md), for `python -m marl_sp.evaluate candidates`: the gate's scores against an independent
 # evaluation (make reproduce runs it for the max-reward runs: 280,000 env steps a run, about 5 CPU minutes).
 selfplay:
   equal_learning: true
