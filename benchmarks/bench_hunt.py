@@ -30,7 +30,7 @@ STUDY = {
     "default": [],
     "width 128": ["model.hidden=[128,128]"],
     "epochs 2": ["algo.num_epochs=2"],
-    "minibatch 2048": ["algo.minibatch_size=2048"],
+    "minibatch 4096": ["algo.minibatch_size=4096"],  # the default before this study chose 2,048
     "lr 3e-4": ["algo.lr=3e-4"],
     "cnn": ["model=cnn"],
 }
