@@ -39,8 +39,8 @@ ERRORS = {e.__name__: e for e in (FloatingPointError, ValueError, RuntimeError, 
 
 
 #: The largest minibatch at which side by side measurably pays (docs/speed.md, "Side by side or one after
-#: another"): on 2 quiet cores an update ran 1.21x as fast side by side at minibatch 128 (actor and critic
-#: apart), 0.92x at 1,024; ppo_fast (2,048) trained at 0.92x, ppo_rllib (128) at 1.05x-1.48x.
+#: another"): on 2 idle cores an update ran 1.41x as fast side by side at minibatch 128 (actor and critic
+#: apart), 0.87x at 1,024; end to end ppo_fast (2,048) trained at 0.87x, ppo_rllib (128) at 1.34x.
 SIDE_BY_SIDE_MAX_MINIBATCH = 128
 
 

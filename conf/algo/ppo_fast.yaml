@@ -1,4 +1,4 @@
-# Settings chosen to learn the most per CPU second (see make bench): larger minibatches, few epochs.
+# Settings chosen to learn the most per env step of the knobs docs/speed.md's time-to-hunt study tried: larger minibatches, few epochs.
 defaults:
   - /PPOSettings_schema@_here_
   - _self_
