@@ -14,8 +14,9 @@ BIN = Path(sys.executable).parent
 @pytest.mark.parametrize(
     "script, expected",
     [
-        ("marl-sp-train", "selfplay: max_reward, naive, none"),
-        # the other entry points in the slow set (make test at most 90 s): each is a fresh interpreter
+        # in the slow set (make test at most 90 s): each is a fresh interpreter; the fast set runs
+        # marl-sp-train --help outside the repository in the test below
+        pytest.param("marl-sp-train", "selfplay: max_reward, naive, none", marks=pytest.mark.slow),
         pytest.param("marl-sp-rollout", "== Configuration groups ==", marks=pytest.mark.slow),
         pytest.param("marl-sp-report", "--threshold-hits", marks=pytest.mark.slow),
         pytest.param("marl-sp-evaluate", "--no-references", marks=pytest.mark.slow),
@@ -29,9 +30,10 @@ def test_entry_points_run_outside_the_repository(tmp_path, script, expected):
     assert expected in result.stdout
 
 
-def test_train_help_lists_every_config_group_with_its_choices():
+def test_train_help_lists_every_config_group_with_its_choices(tmp_path):
+    # the console script, run outside the repository: it finds the config tree from anywhere
     result = subprocess.run(
-        [sys.executable, "-m", "marl_sp.train", "--help"], capture_output=True, text=True, timeout=120
+        [str(BIN / "marl-sp-train"), "--help"], cwd=tmp_path, capture_output=True, text=True, timeout=120
     )
     assert result.returncode == 0, result.stderr[-2000:]
     groups = dict(line.split(": ", 1) for line in result.stdout.splitlines() if ": " in line)

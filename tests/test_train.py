@@ -442,16 +442,31 @@ def test_a_refused_setting_prints_its_one_line_not_a_traceback(tmp_path):
 
 def test_a_setting_hydra_refuses_as_it_composes_prints_its_one_line_too(tmp_path):
     # a wrong type: refused by the schema while Hydra composes, before the run's own checks
-    args = (*TINY, "algo.num_epochs=abc", f"hydra.run.dir={tmp_path}")
-    result = run_cli(*args, HYDRA_FULL_ERROR="0")
+    result = run_cli(*TINY, "algo.num_epochs=abc", f"hydra.run.dir={tmp_path}", HYDRA_FULL_ERROR="0")
     assert result.returncode == EXIT_REJECTED
     assert result.stderr.strip() == "error: algo.num_epochs='abc': must be an integer"
-    full = run_cli(*args, HYDRA_FULL_ERROR="1")
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.slow  # make test at most 90 s; the one-line refusal above runs the same path in the fast set
+def test_with_hydra_full_error_a_refusal_as_hydra_composes_shows_its_traceback(tmp_path):
+    full = run_cli(*TINY, "algo.num_epochs=abc", f"hydra.run.dir={tmp_path}", HYDRA_FULL_ERROR="1")
     assert full.returncode not in (0, EXIT_REJECTED) and "Traceback" in full.stderr
     assert "num_epochs" in full.stderr and not any(tmp_path.iterdir())
 
 
 def test_unknown_config_group_choice_lists_the_choices():
+    # composing as the command line does (the slow test below runs it): one error naming the choices
+    from marl_sp.schemas import compose
+
+    with pytest.raises(ValueError) as refused:
+        compose("config", ["algo=ppo_turbo"])
+    message = str(refused.value)
+    assert "ppo_turbo" in message and "ppo_fast" in message and "ppo_rllib" in message
+
+
+@pytest.mark.slow  # make test at most 90 s; the composition above gives the same message in the fast set
+def test_unknown_config_group_choice_on_the_command_line_lists_the_choices():
     result = run_cli("algo=ppo_turbo", "hydra.run.dir=/tmp/marl_sp_never")
     assert result.returncode != 0
     assert "ppo_turbo" in result.stderr and "ppo_fast" in result.stderr and "ppo_rllib" in result.stderr
