@@ -295,6 +295,17 @@ def mean_interval(values: Any) -> Interval:
     return Interval(float(x.mean()), float(x.mean()) - half, float(x.mean()) + half)
 
 
+def proportion_interval(successes: int, trials: int) -> Interval:
+    """A proportion ``successes / trials`` with its exact (Clopper-Pearson) 95% CI, which holds its
+    coverage at the handful of trials a run gives (a run's gate decisions); NaN with no trial."""
+    from scipy import stats
+
+    if trials == 0:
+        return NAN_INTERVAL
+    ci = stats.binomtest(int(successes), int(trials)).proportion_ci(CONFIDENCE, method="exact")
+    return Interval(successes / trials, float(ci.low), float(ci.high))
+
+
 def rank_correlation(x: Any, y: Any, reps: int = REPS, seed: int = SEED) -> Interval:
     """Spearman's rank correlation of paired values (ties share their mean rank; pairs with a NaN left
     out), with a percentile-bootstrap 95% CI from ``reps`` resamples of the pairs (seeded; resamples

@@ -11,7 +11,8 @@ value and of the area under the curve with 95% CIs, per label and metric), ``com
 probability of improvement of each label over each other, with its CI), the paper's claims with a verdict
 each in ``summary.md``, the gate's activity per run in ``gate.csv`` and ``gate.png``, and, for runs whose
 candidates were evaluated again (``candidates.csv``), the rank correlation of the gate's scores with that
-evaluation in ``gate_correlation.csv``. The statistics and the verdict rules are in ``marl_sp.evidence``.
+evaluation, and the share of the max-reward gate's decisions it makes the same way, in
+``gate_correlation.csv``. The statistics and the verdict rules are in ``marl_sp.evidence``.
 """
 
 from __future__ import annotations
@@ -397,14 +398,83 @@ CORRELATION_FIELDS = (
     "spearman_hits",
     "hits_ci_low",
     "hits_ci_high",
+    "decisions",
+    "agree",
+    "agree_ci_low",
+    "agree_ci_high",
+    "decisions_from_first_reject",
+    "agree_from_first_reject",
 )
+
+MAX_REWARD_GATE = "marl_sp.selfplay.MaxRewardGate"
+
+
+def _score(reward: Any) -> float:
+    """A member's score as ``MaxRewardGate`` ranks it: an unknown one lowest."""
+    return -math.inf if reward is None or math.isnan(float(reward)) else float(reward)
+
+
+def compared_decisions(run: Run, group: str) -> list[dict[str, Any]]:
+    """The max-reward gate's decisions that compared its candidate with a member, replayed from
+    ``menagerie.jsonl``: each reject (the candidate against the lowest-scored member) and each admission
+    that evicted the lowest member, as ``{"iteration", "event", "candidate", "member"}``. Members enter at
+    ``admit`` with the score they were admitted with, take a later ``score`` event's, and leave at
+    ``evict``; the lowest is the first of the lowest score (an unknown score lowest), as the gate takes it.
+    Empty for a run with another gate (its evictions compare nothing)."""
+    gate = _get(run.config, "selfplay.gate._target_")
+    if gate != MAX_REWARD_GATE and not (gate is None and run.scheme == "max_reward"):
+        return []
+    members: dict[int, float] = {}  # id -> score, in the order they entered
+    evicted: dict[int, int] = {}  # iteration -> the member evicted there
+    decisions = []
+    for e in read_events(RunDir(run.path).menagerie_log, run.path):
+        if e.get("group") != group:
+            continue
+        event, snapshot, iteration = e["event"], e["id"], e["iteration"]
+        if event == "evict":
+            evicted[iteration] = snapshot
+            members.pop(snapshot, None)
+        elif event == "reject" and members:
+            lowest = min(members, key=lambda m: members[m])
+            decisions.append(
+                {"iteration": iteration, "event": event, "candidate": snapshot, "member": lowest}
+            )
+        elif event == "admit":
+            if iteration in evicted:
+                member = evicted.pop(iteration)
+                decisions.append(
+                    {"iteration": iteration, "event": event, "candidate": snapshot, "member": member}
+                )
+            members[snapshot] = _score(e.get("reward"))
+        elif event == "score" and snapshot in members:
+            members[snapshot] = _score(e.get("reward"))
+    return decisions
+
+
+def decision_agreement(decisions: list[dict[str, Any]], independent: dict[int, float]) -> tuple[int, int]:
+    """How many of the gate's compared decisions the independent evaluation makes the same way (admit
+    when the candidate's independent reward is above the member's, reject otherwise), of those where
+    both have one (the initial policy, never gated, has none): ``(agree, decisions)``."""
+    checked = [
+        d
+        for d in decisions
+        if not math.isnan(independent.get(d["candidate"], math.nan))
+        and not math.isnan(independent.get(d["member"], math.nan))
+    ]
+    agree = sum(
+        (independent[d["candidate"]] > independent[d["member"]]) == (d["event"] == "admit") for d in checked
+    )
+    return agree, len(checked)
 
 
 def correlation_rows(runs: list[Run], reps: int = evidence.REPS, seed: int = evidence.SEED) -> list[dict]:
     """The rows of gate_correlation.csv: per run with a ``candidates.csv`` (``marl_sp.evaluate
     candidates``) and per group in it, Spearman's rank correlation over its candidates of the gate's
     score with the independent evaluation's reward per agent, and with its hits per agent, each with its
-    bootstrap 95% CI (``evidence.rank_correlation``)."""
+    bootstrap 95% CI (``evidence.rank_correlation``); and for a max-reward gate, how many of its
+    decisions that compared the candidate with a member (``compared_decisions``) the independent rewards
+    make the same way, with the exact 95% CI of that share, overall and from its first reject on (where
+    all rejects mean a menagerie that froze: the check of whether it should have)."""
     rows = []
     for run in runs:
         table = read_candidates(RunDir(run.path).candidates, run.path)
@@ -414,6 +484,14 @@ def correlation_rows(runs: list[Run], reps: int = evidence.REPS, seed: int = evi
             reward, hits = (
                 evidence.rank_correlation(gate, [r[key] for r in mine], reps, seed)
                 for key in ("reward_per_agent", "hits_per_agent")
+            )
+            decisions = compared_decisions(run, group)
+            independent = {r["id"]: r["reward_per_agent"] for r in mine}
+            agree, checked = decision_agreement(decisions, independent)
+            share = evidence.proportion_interval(agree, checked)
+            first = next((d["iteration"] for d in decisions if d["event"] == "reject"), math.inf)
+            late_agree, late = decision_agreement(
+                [d for d in decisions if d["iteration"] >= first], independent
             )
             rows.append(
                 {
@@ -429,6 +507,12 @@ def correlation_rows(runs: list[Run], reps: int = evidence.REPS, seed: int = evi
                     "spearman_hits": hits.point,
                     "hits_ci_low": hits.low,
                     "hits_ci_high": hits.high,
+                    "decisions": checked,
+                    "agree": share.point,
+                    "agree_ci_low": share.low,
+                    "agree_ci_high": share.high,
+                    "decisions_from_first_reject": late,
+                    "agree_from_first_reject": late_agree,
                 }
             )
     return rows
@@ -1022,15 +1106,27 @@ def _correlation_table(rows: list[dict[str, Any]], reps: int, seed: int) -> list
         f"(seed {seed}), which treats them as exchangeable (consecutive ones are alike: if anything too "
         "narrow).",
         "",
-        "| run | group | candidates | episodes each | ρ(gate, reward) [95% CI] | ρ(gate, hits) [95% CI] |",
-        "|---|---|---:|---:|---:|---:|",
+        "",
+        "Decisions: the max-reward gate's decisions that compared the candidate with the lowest-scored "
+        "member (every reject, and every admission that evicted that member) where both were evaluated "
+        "again (the initial policy never was); same: the share of them the independent rewards per agent "
+        "decide the same way (admit when the candidate's is above the member's), [95% CI] exact "
+        "(Clopper-Pearson); from the first reject: the same decided / the decisions from the gate's first "
+        "reject on, where a menagerie that rejects everything froze. Both evaluations are noisy, so "
+        "agreement is a floor on the gate's accuracy on its own decisions, not the accuracy itself.",
+        "",
+        "| run | group | candidates | episodes each | ρ(gate, reward) [95% CI] | ρ(gate, hits) [95% CI] "
+        "| decisions | same [95% CI] | from the first reject: same / decisions |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         reward = _ci(r["spearman_reward"], r["reward_ci_low"], r["reward_ci_high"])
         hits = _ci(r["spearman_hits"], r["hits_ci_low"], r["hits_ci_high"])
+        same = _ci(r["agree"], r["agree_ci_low"], r["agree_ci_high"])
+        late = f"{r['agree_from_first_reject']} / {r['decisions_from_first_reject']}"
         out.append(
             f"| {markdown_text(r['run'])} | {markdown_text(r['policy_group'])} | {r['candidates']} "
-            f"| {r['episodes']} | {reward} | {hits} |"
+            f"| {r['episodes']} | {reward} | {hits} | {r['decisions']} | {same} | {late} |"
         )
     return out
 

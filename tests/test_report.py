@@ -652,6 +652,69 @@ def test_the_report_gives_each_runs_rank_correlation_of_gate_and_independent_sco
         assert f"| max_reward s{seed} | predator | {len(table)} | 16 | {reward} | {rho_hits} |" in summary
 
 
+def test_the_report_checks_each_max_reward_decision_against_the_independent_evaluation(
+    tmp_path: Path,
+) -> None:
+    """gate_correlation.csv replays the max-reward gate's log: a reject compared the candidate with the
+    lowest-scored member, an admission with the member it evicted; the independent rewards decide each
+    again, the initial policy (never evaluated again) left out, and the share that agree has its exact CI;
+    a FIFO gate's evictions compare nothing."""
+    from marl_sp.report import compared_decisions
+    from marl_sp.run import CANDIDATE_FIELDS, write_csv
+
+    sweep = claims_sweep(tmp_path / "sweep", {"naive": "late", "max_reward": "rising"}, seeds=1)
+    job = sweep / "selfplay=max_reward,seed=0"
+
+    def event(iteration: int, kind: str, snapshot: int, reward: float | None = None) -> str:
+        return json.dumps(
+            {"iteration": iteration, "group": "predator", "event": kind, "id": snapshot, "reward": reward}
+        )
+
+    log = [  # a menagerie of 2: (iteration, event, id, the gate's score)
+        (0, "admit", 0, None),
+        (1, "score", 0, 1.0),
+        (2, "admit", 1, 3.0),  # not full: no comparison
+        (3, "evict", 0, None),
+        (3, "admit", 2, 2.0),  # against member 0, the initial policy
+        (4, "reject", 3, 1.5),  # against member 2 (2.0 < 3.0)
+        (5, "evict", 2, None),
+        (5, "admit", 4, 5.0),  # against member 2
+        (6, "reject", 5, 2.5),  # against member 1 (3.0 < 5.0)
+    ]
+    (job / "menagerie.jsonl").write_text("\n".join(event(*e) for e in log) + "\n")
+    independent = {1: 3.0, 2: 2.0, 3: 1.0, 4: 1.0, 5: 4.0}  # agrees at 4; not at 5 (1 < 2) nor 6 (4 > 3)
+    rows = [
+        ["predator", i, it, kind, score, independent[i], "", 8, 7]
+        for it, kind, i, score in log
+        if kind in ("admit", "reject") and it > 0
+    ]
+    write_csv(job / "candidates.csv", list(CANDIDATE_FIELDS), rows)
+
+    naive, run = load_runs(sweep)
+    assert naive.scheme == "naive" and compared_decisions(naive, "predator") == []  # FIFO compares nothing
+    assert [
+        (d["iteration"], d["event"], d["candidate"], d["member"]) for d in compared_decisions(run, "predator")
+    ] == [
+        (3, "admit", 2, 0),
+        (4, "reject", 3, 2),
+        (5, "admit", 4, 2),
+        (6, "reject", 5, 1),
+    ]
+    main([str(sweep), "--out", str(tmp_path / "out"), "--reps", "50"])
+    (got,) = read_rows(tmp_path / "out" / "gate_correlation.csv")
+    share = evidence.proportion_interval(1, 3)
+    assert (got["decisions"], got["decisions_from_first_reject"], got["agree_from_first_reject"]) == (
+        "3",
+        "3",
+        "1",
+    )
+    assert [float(got[k]) for k in ("agree", "agree_ci_low", "agree_ci_high")] == pytest.approx(
+        [1 / 3, share.low, share.high]
+    )
+    assert 0.0 < share.low < 1 / 3 < share.high < 1.0
+    assert f"| 3 | {share} | 1 / 3 |" in (tmp_path / "out" / "summary.md").read_text()
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not (RESULTS / "runs").is_dir(), reason="docs/results ships no runs yet")
 def test_docs_results_tables_are_rebuilt_from_its_shipped_runs(tmp_path: Path, monkeypatch) -> None:
