@@ -9,7 +9,9 @@ the sampled member's age), ``profiles.png`` (performance profiles of the final v
 ``summary.md`` / ``summary.csv`` (final, best, steps to a threshold, collapse, and the IQM of the final
 value and of the area under the curve with 95% CIs, per label and metric), ``comparisons.csv`` (the
 probability of improvement of each label over each other, with its CI), the paper's claims with a verdict
-each in ``summary.md``, the gate's activity per run in ``gate.csv`` and ``gate.png``, and, for runs whose
+each in ``summary.md``, what each run did (its env steps, training time, resumes, and the transitions and
+SGD steps each group learned from an iteration) in ``runs.csv``, the gate's activity per run in ``gate.csv``
+and ``gate.png``, and, for runs whose
 candidates were evaluated again (``candidates.csv``), the rank correlation of the gate's scores with that
 evaluation, and the share of the max-reward gate's decisions it makes the same way, in
 ``gate_correlation.csv``. The statistics and the verdict rules are in ``marl_sp.evidence``.
@@ -317,6 +319,7 @@ GATE_FIELDS = (
     "first_reject_iteration",
     "first_reject_env_steps",
     "admits_after_first_reject",
+    "first_unlike_fifo_iteration",
     "sampled_age_iterations",
     "sampled_age_env_steps",
 )
@@ -344,10 +347,27 @@ def _steps_at(run: Run, iteration: int) -> float:
     return float(run.env_steps[hit[-1]]) if hit.size else math.nan
 
 
+def first_unlike_fifo(events: list[dict[str, Any]]) -> int | None:
+    """The first iteration at which a gate did what the naive scheme's FIFO gate would not: a reject, or
+    an eviction of a member other than the oldest; None if it never did (a FIFO gate never does). Up to
+    there its menagerie is the one the naive scheme holds; with the same seed and settings, and neither
+    run resumed before (a resume reseeds the worlds), so is the whole run."""
+    members: list[int] = []
+    for e in events:
+        if e["event"] == "reject" or (e["event"] == "evict" and members[:1] != [e["id"]]):
+            return int(e["iteration"])
+        if e["event"] == "evict":
+            members.pop(0)
+        elif e["event"] == "admit":
+            members.append(e["id"])
+    return None
+
+
 def gate_rows(runs: list[Run]) -> list[dict[str, Any]]:
     """The rows of gate.csv: per self-play run and self-play group, what the gate did with the candidates
     (the policy after each update): admitted, rejected, the members it evicted, and how many it admitted
-    after its first reject (0: the menagerie froze at that reject). The initial policy,
+    after its first reject (0: the menagerie froze at that reject), and the first iteration at which it
+    did what FIFO would not (``first_unlike_fifo``). The initial policy,
     admitted at iteration 0 before any gate, counts in neither ``candidates`` nor ``admits``. The sampled
     member's age: ``evidence.sampled_age``, in iterations and in env steps."""
     rows = []
@@ -376,6 +396,7 @@ def gate_rows(runs: list[Run]) -> list[dict[str, Any]]:
                     "admits_after_first_reject": None
                     if first is None
                     else sum(e["event"] == "admit" and e["iteration"] > first for e in mine),
+                    "first_unlike_fifo_iteration": first_unlike_fifo(mine),
                     "sampled_age_iterations": age,
                     "sampled_age_env_steps": age * frames_per_batch(run),
                 }
@@ -516,6 +537,88 @@ def correlation_rows(runs: list[Run], reps: int = evidence.REPS, seed: int = evi
                 }
             )
     return rows
+
+
+# ---------------------------------------------------------------- what each run did
+
+LEARNING = ("transitions", "sgd_steps")
+
+
+def _last(run: Run, key: str) -> float:
+    """A metrics.csv column's last logged value; NaN if it has none."""
+    values = run.metrics.get(key)
+    logged = values[~np.isnan(values)] if values is not None else np.array([])
+    return float(logged[-1]) if logged.size else math.nan
+
+
+def _per_iteration(run: Run, key: str) -> float:
+    values = run.metrics.get(key)
+    return float(np.nanmean(values)) if values is not None and not np.isnan(values).all() else math.nan
+
+
+def run_rows(runs: list[Run]) -> list[dict[str, Any]]:
+    """The rows of runs.csv: per run its iterations and env steps; the env steps equal learning's extra
+    worlds played besides (``extra_env_steps``; the gate's evaluation episodes are not counted); its training
+    time (``wall_s``, summed over its sittings, the iterations a resume redid left out); the iterations it
+    resumed at; and per learning group the transitions and SGD steps it learned from an iteration (means
+    over its iterations): what a comparison of schemes holds equal, or does not."""
+    suffix = "/" + LEARNING[0]
+    groups = sorted({k[: -len(suffix)] for r in runs for k in r.metrics if k.endswith(suffix)})
+    rows = []
+    for run in runs:
+        row = {
+            "run": run.name,
+            "label": run.group,
+            "seed": run.seed,
+            "iterations": _last(run, "iteration"),
+            "env_steps": float(run.env_steps[-1]) if run.env_steps.size else math.nan,
+            "extra_env_steps": _last(run, "extra_env_steps"),
+            "wall_s": _last(run, "wall_s"),
+            "resumed_at": " ".join(map(str, run.resumed_at)),
+        }
+        for group in groups:
+            for what in LEARNING:
+                row[f"{group}/{what}_per_iteration"] = _per_iteration(run, f"{group}/{what}")
+        rows.append(row)
+    return rows
+
+
+def _runs_table(rows: list[dict[str, Any]]) -> list[str]:
+    learned = [
+        k[: -len("/transitions_per_iteration")] for k in rows[0] if k.endswith("/transitions_per_iteration")
+    ]
+    out = [
+        "",
+        "## What each run did (runs.csv)",
+        "",
+        "Extra env steps: what equal learning's extra worlds played besides the budget (the gate's "
+        "evaluation episodes not counted); training time: `wall_s`, summed over a run's sittings; per "
+        "learning group, the transitions and SGD steps it learned from an iteration (means over the run's "
+        "iterations).",
+        "",
+        "| run | iterations | env steps | extra env steps | training time (s) | resumed at | "
+        + " | ".join(f"{markdown_text(g)}: transitions / SGD steps per iteration" for g in learned)
+        + " |",
+        "|---|---:|---:|---:|---:|---|" + "---:|" * len(learned),
+    ]
+    for r in rows:
+        cells = [
+            _count(r["iterations"]),
+            _count(r["env_steps"]),
+            _count(r["extra_env_steps"]),
+            _count(r["wall_s"]),
+            r["resumed_at"] or "–",
+            *(
+                f"{_count(r[f'{g}/transitions_per_iteration'])} / {_count(r[f'{g}/sgd_steps_per_iteration'])}"
+                for g in learned
+            ),
+        ]
+        out.append(f"| {markdown_text(r['run'])} | " + " | ".join(cells) + " |")
+    return out
+
+
+def _count(x: float) -> str:
+    return "–" if _missing(x) else f"{x:,.0f}" if float(x).is_integer() or abs(x) >= 100 else f"{x:,.1f}"
 
 
 # ---------------------------------------------------------------- menagerie size
@@ -877,10 +980,12 @@ def markdown_summary(
     seed: int = evidence.SEED,
     min_seeds: int = evidence.MIN_SEEDS,
     correlations: list[dict[str, Any]] | None = None,
+    runs_table: list[dict[str, Any]] | None = None,
 ) -> str:
     """summary.md: a header, the runs left out and why, the definitions, the paper's claims with their
     verdicts on each metric ``claims`` holds them for, one table per metric, the comparisons on those
-    metrics, the menagerie-size section (when the runs vary ``selfplay.size``), the gate's activity and
+    metrics, the menagerie-size section (when the runs vary ``selfplay.size``), what each run did
+    (``runs_table``: ``run_rows``), the gate's activity and
     the rank correlation of its scores with an independent evaluation (``correlations``, where runs have
     it). Text from the run dirs (names, paths, errors) is escaped (``markdown_text``): it cannot start a
     line."""
@@ -930,6 +1035,8 @@ def markdown_summary(
             lines += _comparisons_table(shown, metric, list(groups_of(runs)))
     if len(selfplay_sizes(runs)) > 1:
         lines += _size_section(runs, gate or [], reps, seed)
+    if runs_table:
+        lines += _runs_table(runs_table)
     if gate is not None:
         lines += _gate_table(gate)
     if correlations:
@@ -1243,8 +1350,20 @@ def main(argv: list[str] | None = None) -> list[Path]:
     used = {r.path for r in runs}
     left_out = [r for r in find_runs([args.sweep_dir], max_depth=MAX_DEPTH) if r.path not in used]
     correlations = correlation_rows(runs, reps, seed)
+    did = run_rows(runs)
     summary = markdown_summary(
-        runs, rows, args.sweep_dir, left_out, claims, compared, gate, reps, seed, args.min_seeds, correlations
+        runs,
+        rows,
+        args.sweep_dir,
+        left_out,
+        claims,
+        compared,
+        gate,
+        reps,
+        seed,
+        args.min_seeds,
+        correlations,
+        did,
     )
     write_text(output("summary.md"), summary)
     written += [
@@ -1253,6 +1372,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
         write_csv(compared, output("comparisons.csv"), COMPARISON_FIELDS),
         write_csv(gate, output("gate.csv"), list(GATE_FIELDS)),
         write_csv(correlations, output("gate_correlation.csv"), list(CORRELATION_FIELDS)),
+        write_csv(did, output("runs.csv"), ["run"]),
     ]
     for path in written:
         print(path)

@@ -564,7 +564,7 @@ def test_verdicts_on_hunting_beside_the_papers_metric_which_says_what_it_counts(
 # ---------------------------------------------------------------- shipped runs
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
-TABLES = ("summary.md", "summary.csv", "comparisons.csv", "gate.csv", "gate_correlation.csv")
+TABLES = ("summary.md", "summary.csv", "comparisons.csv", "gate.csv", "gate_correlation.csv", "runs.csv")
 
 
 def write_candidates(job: Path, seed: int) -> list[dict[str, float]]:
@@ -713,6 +713,65 @@ def test_the_report_checks_each_max_reward_decision_against_the_independent_eval
     )
     assert 0.0 < share.low < 1 / 3 < share.high < 1.0
     assert f"| 3 | {share} | 1 / 3 |" in (tmp_path / "out" / "summary.md").read_text()
+
+
+def test_the_gate_parts_from_fifo_at_its_first_reject_or_its_first_eviction_of_a_younger_member() -> None:
+    """gate.csv's first_unlike_fifo_iteration: where a max-reward run's menagerie stops being the naive
+    run's."""
+    from marl_sp.report import first_unlike_fifo
+
+    def log(*events: tuple[int, str, int]) -> list[dict]:
+        return [{"iteration": i, "event": e, "id": k} for i, e, k in events]
+
+    fifo = log(
+        (0, "admit", 0), (1, "admit", 1), (2, "evict", 0), (2, "admit", 2), (3, "evict", 1), (3, "admit", 3)
+    )
+    assert first_unlike_fifo(fifo) is None
+    younger = log(
+        (0, "admit", 0), (1, "admit", 1), (2, "evict", 0), (2, "admit", 2), (3, "evict", 2), (3, "admit", 3)
+    )
+    assert first_unlike_fifo(younger) == 3
+    assert first_unlike_fifo(log((0, "admit", 0), (1, "admit", 1), (2, "reject", 2))) == 2
+
+
+def test_the_report_says_what_each_run_learned_from_and_where_it_resumed(tmp_path: Path) -> None:
+    """runs.csv and summary.md: per run its iterations, env steps, equal learning's extra env steps, its
+    training time, where it resumed, and per learning group the transitions and SGD steps an iteration."""
+    for scheme, transitions, sgd in (("none", 25_000, 52), ("naive", 20_000, 40)):
+        job = tmp_path / "sweep" / f"selfplay={scheme},seed=0"
+        rows = [
+            {
+                "iteration": i,
+                "env_steps": 1000 * i,
+                "extra_env_steps": (250 * i if scheme == "naive" else 0),
+                "wall_s": 2.5 * i,
+                "predator/transitions": transitions,
+                "predator/sgd_steps": sgd + (i % 2),  # means over the iterations: sgd + 0.5
+                "episode_reward_mean_iter": float(i),
+                "episodes_this_iteration": 2,
+            }
+            for i in range(1, 11)
+        ]
+        write_job(job, job_config(scheme, 0), rows)
+        config = OmegaConf.to_container(OmegaConf.load(job / ".hydra" / "config.yaml"))
+        status = {"state": "complete", "config": config, "resumed_at": [4, 7] if scheme == "naive" else []}
+        (job / "run.json").write_text(json.dumps(status))
+    main([str(tmp_path / "sweep"), "--out", str(tmp_path / "out"), "--reps", "50"])
+    got = {r["run"]: r for r in read_rows(tmp_path / "out" / "runs.csv")}
+    assert set(got) == {"baseline (none) s0", "naive s0"}
+    naive = got["naive s0"]
+    assert (naive["iterations"], naive["env_steps"], naive["extra_env_steps"], naive["wall_s"]) == (
+        "10.0",
+        "10000.0",
+        "2500.0",
+        "25.0",
+    )
+    assert naive["resumed_at"] == "4 7" and got["baseline (none) s0"]["resumed_at"] == ""
+    assert float(naive["predator/transitions_per_iteration"]) == 20_000
+    assert float(naive["predator/sgd_steps_per_iteration"]) == 40.5
+    summary = (tmp_path / "out" / "summary.md").read_text()
+    assert "| naive s0 | 10 | 10,000 | 2,500 | 25 | 4 7 | 20,000 / 40.5 |" in summary
+    assert "| baseline (none) s0 | 10 | 10,000 | 0 | 25 | – | 25,000 / 52.5 |" in summary
 
 
 @pytest.mark.slow
