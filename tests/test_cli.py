@@ -38,7 +38,7 @@ def test_train_help_lists_every_config_group_with_its_choices(tmp_path):
     assert result.returncode == 0, result.stderr[-2000:]
     groups = dict(line.split(": ", 1) for line in result.stdout.splitlines() if ": " in line)
     expected = {
-        "algo": "ppo_fast, ppo_mpe, ppo_rllib",
+        "algo": "ppo_fast, ppo_mpe, ppo_mpe_spread, ppo_rllib",
         "env": "adversarial_pursuit, adversarial_pursuit_pettingzoo, battle",
         "model": "cnn, cnn_padded, mlp",
         "selfplay": "max_reward, naive, none",

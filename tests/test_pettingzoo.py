@@ -55,7 +55,8 @@ def test_pettingzoo_batch_answers_for_the_batch_like_the_native_env():
 @pytest.mark.parametrize("env_config", MPE_CONFIGS)
 def test_each_mpe_config_trains_and_its_policies_play(make_cfg, tmp_path, env_config):
     cfg = make_cfg(f"env={env_config}", *TINY_MPE)
-    assert cfg.algo.name == "ppo_mpe", "an MPE env config brings its PPO preset"
+    preset = "ppo_mpe_spread" if env_config.startswith("simple_spread") else "ppo_mpe"
+    assert cfg.algo.name == preset, "an MPE env config brings its PPO preset"
     row = train(cfg, tmp_path)
     assert row["env_steps"] == 200 and row["episodes"] > 0
     env = build(cfg.env, num_envs=2, seed=5)
