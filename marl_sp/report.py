@@ -347,27 +347,11 @@ def _steps_at(run: Run, iteration: int) -> float:
     return float(run.env_steps[hit[-1]]) if hit.size else math.nan
 
 
-def first_unlike_fifo(events: list[dict[str, Any]]) -> int | None:
-    """The first iteration at which a gate did what the naive scheme's FIFO gate would not: a reject, or
-    an eviction of a member other than the oldest; None if it never did (a FIFO gate never does). Up to
-    there its menagerie is the one the naive scheme holds; with the same seed and settings, and neither
-    run resumed before (a resume reseeds the worlds), so is the whole run."""
-    members: list[int] = []
-    for e in events:
-        if e["event"] == "reject" or (e["event"] == "evict" and members[:1] != [e["id"]]):
-            return int(e["iteration"])
-        if e["event"] == "evict":
-            members.pop(0)
-        elif e["event"] == "admit":
-            members.append(e["id"])
-    return None
-
-
 def gate_rows(runs: list[Run]) -> list[dict[str, Any]]:
     """The rows of gate.csv: per self-play run and self-play group, what the gate did with the candidates
     (the policy after each update): admitted, rejected, the members it evicted, and how many it admitted
     after its first reject (0: the menagerie froze at that reject), and the first iteration at which it
-    did what FIFO would not (``first_unlike_fifo``). The initial policy,
+    did what FIFO would not (``evidence.first_unlike_fifo``). The initial policy,
     admitted at iteration 0 before any gate, counts in neither ``candidates`` nor ``admits``. The sampled
     member's age: ``evidence.sampled_age``, in iterations and in env steps."""
     rows = []
@@ -396,7 +380,7 @@ def gate_rows(runs: list[Run]) -> list[dict[str, Any]]:
                     "admits_after_first_reject": None
                     if first is None
                     else sum(e["event"] == "admit" and e["iteration"] > first for e in mine),
-                    "first_unlike_fifo_iteration": first_unlike_fifo(mine),
+                    "first_unlike_fifo_iteration": evidence.first_unlike_fifo(mine),
                     "sampled_age_iterations": age,
                     "sampled_age_env_steps": age * frames_per_batch(run),
                 }
@@ -430,62 +414,15 @@ CORRELATION_FIELDS = (
 MAX_REWARD_GATE = "marl_sp.selfplay.MaxRewardGate"
 
 
-def _score(reward: Any) -> float:
-    """A member's score as ``MaxRewardGate`` ranks it: an unknown one lowest."""
-    return -math.inf if reward is None or math.isnan(float(reward)) else float(reward)
-
-
 def compared_decisions(run: Run, group: str) -> list[dict[str, Any]]:
-    """The max-reward gate's decisions that compared its candidate with a member, replayed from
-    ``menagerie.jsonl``: each reject (the candidate against the lowest-scored member) and each admission
-    that evicted the lowest member, as ``{"iteration", "event", "candidate", "member"}``. Members enter at
-    ``admit`` with the score they were admitted with, take a later ``score`` event's, and leave at
-    ``evict``; the lowest is the first of the lowest score (an unknown score lowest), as the gate takes it.
-    Empty for a run with another gate (its evictions compare nothing)."""
+    """A max-reward run's gate decisions that compared its candidate with a member, replayed from its
+    ``menagerie.jsonl`` (``evidence.compared_decisions``); empty for a run with another gate (its
+    evictions compare nothing)."""
     gate = _get(run.config, "selfplay.gate._target_")
     if gate != MAX_REWARD_GATE and not (gate is None and run.scheme == "max_reward"):
         return []
-    members: dict[int, float] = {}  # id -> score, in the order they entered
-    evicted: dict[int, int] = {}  # iteration -> the member evicted there
-    decisions = []
-    for e in read_events(RunDir(run.path).menagerie_log, run.path):
-        if e.get("group") != group:
-            continue
-        event, snapshot, iteration = e["event"], e["id"], e["iteration"]
-        if event == "evict":
-            evicted[iteration] = snapshot
-            members.pop(snapshot, None)
-        elif event == "reject" and members:
-            lowest = min(members, key=lambda m: members[m])
-            decisions.append(
-                {"iteration": iteration, "event": event, "candidate": snapshot, "member": lowest}
-            )
-        elif event == "admit":
-            if iteration in evicted:
-                member = evicted.pop(iteration)
-                decisions.append(
-                    {"iteration": iteration, "event": event, "candidate": snapshot, "member": member}
-                )
-            members[snapshot] = _score(e.get("reward"))
-        elif event == "score" and snapshot in members:
-            members[snapshot] = _score(e.get("reward"))
-    return decisions
-
-
-def decision_agreement(decisions: list[dict[str, Any]], independent: dict[int, float]) -> tuple[int, int]:
-    """How many of the gate's compared decisions the independent evaluation makes the same way (admit
-    when the candidate's independent reward is above the member's, reject otherwise), of those where
-    both have one (the initial policy, never gated, has none): ``(agree, decisions)``."""
-    checked = [
-        d
-        for d in decisions
-        if not math.isnan(independent.get(d["candidate"], math.nan))
-        and not math.isnan(independent.get(d["member"], math.nan))
-    ]
-    agree = sum(
-        (independent[d["candidate"]] > independent[d["member"]]) == (d["event"] == "admit") for d in checked
-    )
-    return agree, len(checked)
+    events = read_events(RunDir(run.path).menagerie_log, run.path)
+    return evidence.compared_decisions([e for e in events if e.get("group") == group])
 
 
 def correlation_rows(runs: list[Run], reps: int = evidence.REPS, seed: int = evidence.SEED) -> list[dict]:
@@ -508,10 +445,10 @@ def correlation_rows(runs: list[Run], reps: int = evidence.REPS, seed: int = evi
             )
             decisions = compared_decisions(run, group)
             independent = {r["id"]: r["reward_per_agent"] for r in mine}
-            agree, checked = decision_agreement(decisions, independent)
+            agree, checked = evidence.decision_agreement(decisions, independent)
             share = evidence.proportion_interval(agree, checked)
             first = next((d["iteration"] for d in decisions if d["event"] == "reject"), math.inf)
-            late_agree, late = decision_agreement(
+            late_agree, late = evidence.decision_agreement(
                 [d for d in decisions if d["iteration"] >= first], independent
             )
             rows.append(
