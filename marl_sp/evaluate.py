@@ -45,8 +45,6 @@ from marl_sp.run import (
     inside,
     markdown_text,
     output_root,
-    read_candidates,
-    read_events,
     write_csv,
     write_text,
 )
@@ -384,7 +382,6 @@ def independent_evaluation(
 def gated_candidates(run: Run) -> list[dict]:
     """The candidates the gate judged, in order: the ``admit`` and ``reject`` events of ``menagerie.jsonl``
     after iteration 0 (where the initial policy is admitted, not gated), with the gate's score."""
-    events = read_events(RunDir(run.path).menagerie_log, run.path)
     return [
         {
             "group": e["group"],
@@ -393,7 +390,7 @@ def gated_candidates(run: Run) -> list[dict]:
             "event": e["event"],
             "gate_score": math.nan if e.get("reward") is None else float(e["reward"]),
         }
-        for e in events
+        for e in run.events
         if e["event"] in ("admit", "reject") and e["iteration"] > 0
     ]
 
@@ -474,8 +471,7 @@ def candidates_main(argv: list[str] | None = None) -> list[Path]:
         except ValueError as err:  # a --seed of the gate's
             parser.error(str(err))
         planned = [(c["group"], c["id"], evaluation.episodes, evaluation.seed) for c in gated_candidates(run)]
-        done = read_candidates(run_dir.candidates, run.path)
-        if [(r["group"], r["id"], r["episodes"], r["seed"]) for r in done] == planned:
+        if [(r["group"], r["id"], r["episodes"], r["seed"]) for r in run.candidates] == planned:
             print(f"complete, skipped: {run_dir.candidates}", file=sys.stderr)
             continue
         start, cpu = time.perf_counter(), time.process_time()

@@ -34,17 +34,9 @@ from matplotlib.ticker import FuncFormatter
 
 from marl_sp import evidence
 from marl_sp.envs.tasks import ENDED, REWARD, Metric, known_metrics, make_task
-from marl_sp.run import (
-    RunDir,
-    csv_lines,
-    inside,
-    markdown_text,
-    output_root,
-    read_candidates,
-    read_events,
-    write_text,
-)
+from marl_sp.run import csv_lines, inside, markdown_text, output_root, write_text
 from marl_sp.runs import Run, assign_labels, find_runs, selfplay_sizes, usable_runs
+from marl_sp.selfplay import gates
 
 STEPS_LABEL = "environment steps (all worlds)"
 MAX_DEPTH = 3
@@ -327,8 +319,7 @@ GATE_FIELDS = (
 
 def gate_events(run: Run) -> list[dict[str, Any]]:
     """The admit, reject, evict and sample events of a run's ``menagerie.jsonl`` (none for a baseline)."""
-    records = read_events(RunDir(run.path).menagerie_log, run.path)
-    return [r for r in records if r["event"] in ("admit", "reject", "evict", "sample")]
+    return [r for r in run.events if r["event"] in ("admit", "reject", "evict", "sample")]
 
 
 def frames_per_batch(run: Run) -> float:
@@ -351,7 +342,7 @@ def gate_rows(runs: list[Run]) -> list[dict[str, Any]]:
     """The rows of gate.csv: per self-play run and self-play group, what the gate did with the candidates
     (the policy after each update): admitted, rejected, the members it evicted, and how many it admitted
     after its first reject (0: the menagerie froze at that reject), and the first iteration at which it
-    did what FIFO would not (``evidence.first_unlike_fifo``). The initial policy,
+    did what FIFO would not (``gates.first_unlike_fifo``). The initial policy,
     admitted at iteration 0 before any gate, counts in neither ``candidates`` nor ``admits``. The sampled
     member's age: ``evidence.sampled_age``, in iterations and in env steps."""
     rows = []
@@ -380,7 +371,7 @@ def gate_rows(runs: list[Run]) -> list[dict[str, Any]]:
                     "admits_after_first_reject": None
                     if first is None
                     else sum(e["event"] == "admit" and e["iteration"] > first for e in mine),
-                    "first_unlike_fifo_iteration": evidence.first_unlike_fifo(mine),
+                    "first_unlike_fifo_iteration": gates.first_unlike_fifo(mine),
                     "sampled_age_iterations": age,
                     "sampled_age_env_steps": age * frames_per_batch(run),
                 }
@@ -416,13 +407,12 @@ MAX_REWARD_GATE = "marl_sp.selfplay.MaxRewardGate"
 
 def compared_decisions(run: Run, group: str) -> list[dict[str, Any]]:
     """A max-reward run's gate decisions that compared its candidate with a member, replayed from its
-    ``menagerie.jsonl`` (``evidence.compared_decisions``); empty for a run with another gate (its
+    ``menagerie.jsonl`` (``gates.compared_decisions``); empty for a run with another gate (its
     evictions compare nothing)."""
     gate = _get(run.config, "selfplay.gate._target_")
     if gate != MAX_REWARD_GATE and not (gate is None and run.scheme == "max_reward"):
         return []
-    events = read_events(RunDir(run.path).menagerie_log, run.path)
-    return evidence.compared_decisions([e for e in events if e.get("group") == group])
+    return gates.compared_decisions([e for e in run.events if e.get("group") == group])
 
 
 def correlation_rows(runs: list[Run], reps: int = evidence.REPS, seed: int = evidence.SEED) -> list[dict]:
@@ -435,9 +425,8 @@ def correlation_rows(runs: list[Run], reps: int = evidence.REPS, seed: int = evi
     all rejects mean a menagerie that froze: the check of whether it should have)."""
     rows = []
     for run in runs:
-        table = read_candidates(RunDir(run.path).candidates, run.path)
-        for group in dict.fromkeys(r["group"] for r in table):
-            mine = [r for r in table if r["group"] == group]
+        for group in dict.fromkeys(r["group"] for r in run.candidates):
+            mine = [r for r in run.candidates if r["group"] == group]
             gate = [r["gate_score"] for r in mine]
             reward, hits = (
                 evidence.rank_correlation(gate, [r[key] for r in mine], reps, seed)
@@ -493,14 +482,19 @@ def _per_iteration(run: Run, key: str) -> float:
     return float(np.nanmean(values)) if values is not None and not np.isnan(values).all() else math.nan
 
 
+def learning_groups(runs: list[Run]) -> list[str]:
+    """The groups that learned in any of the runs (those with a ``<group>/transitions`` column)."""
+    suffix = "/" + LEARNING[0]
+    return sorted({k[: -len(suffix)] for r in runs for k in r.metrics if k.endswith(suffix)})
+
+
 def run_rows(runs: list[Run]) -> list[dict[str, Any]]:
     """The rows of runs.csv: per run its iterations and env steps; the env steps equal learning's extra
     worlds played besides (``extra_env_steps``; the gate's evaluation episodes are not counted); its training
     time (``wall_s``, summed over its sittings, the iterations a resume redid left out); the iterations it
     resumed at; and per learning group the transitions and SGD steps it learned from an iteration (means
     over its iterations): what a comparison of schemes holds equal, or does not."""
-    suffix = "/" + LEARNING[0]
-    groups = sorted({k[: -len(suffix)] for r in runs for k in r.metrics if k.endswith(suffix)})
+    groups = learning_groups(runs)
     rows = []
     for run in runs:
         row = {
@@ -520,10 +514,7 @@ def run_rows(runs: list[Run]) -> list[dict[str, Any]]:
     return rows
 
 
-def _runs_table(rows: list[dict[str, Any]]) -> list[str]:
-    learned = [
-        k[: -len("/transitions_per_iteration")] for k in rows[0] if k.endswith("/transitions_per_iteration")
-    ]
+def _runs_table(rows: list[dict[str, Any]], learned: list[str]) -> list[str]:
     out = [
         "",
         "## What each run did (runs.csv)",
@@ -973,7 +964,7 @@ def markdown_summary(
     if len(selfplay_sizes(runs)) > 1:
         lines += _size_section(runs, gate or [], reps, seed)
     if runs_table:
-        lines += _runs_table(runs_table)
+        lines += _runs_table(runs_table, learning_groups(runs))
     if gate is not None:
         lines += _gate_table(gate)
     if correlations:
@@ -1149,7 +1140,6 @@ def _correlation_table(rows: list[dict[str, Any]], reps: int, seed: int) -> list
         f"the current policy's agents; [95% CI]: percentile bootstrap of {reps} resamples of the candidates "
         f"(seed {seed}), which treats them as exchangeable (consecutive ones are alike: if anything too "
         "narrow).",
-        "",
         "",
         "Decisions: the max-reward gate's decisions that compared the candidate with the lowest-scored "
         "member (every reject, and every admission that evicted that member) where both were evaluated "

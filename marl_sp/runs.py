@@ -53,6 +53,8 @@ class Run:
     name: str = ""  # one run: label and seed (and its folder where two would read the same)
     warnings: list[str] = field(default_factory=list)
     resumed_at: list[int] = field(default_factory=list)  # iterations it resumed at (run.json)
+    events: list[dict[str, Any]] = field(default_factory=list)  # menagerie.jsonl, read once
+    candidates: list[dict[str, Any]] = field(default_factory=list)  # candidates.csv, read once
 
     @property
     def complete(self) -> bool:
@@ -132,8 +134,8 @@ def read_run(path: Path) -> Run:
         check_stored_config(config)
     except ValueError as err:
         raise RunDirError(f"{source}: {err}") from None
-    read_events(run_dir.menagerie_log, path)  # report reads them: a malformed log leaves the run out
-    read_candidates(run_dir.candidates, path)  # and these
+    events = read_events(run_dir.menagerie_log, path)  # a malformed log leaves the run out
+    candidates = read_candidates(run_dir.candidates, path)  # and a malformed table
     done = int(columns["iteration"][-1]) if len(columns.get("iteration", [])) else 0
     planned = status.get("iterations") or _planned(config)
     state = status.get("state")
@@ -167,6 +169,8 @@ def read_run(path: Path) -> Run:
         role=(selfplay.get("role") or {}).get("name"),
         size=int(size) if isinstance(size, int) else None,
         resumed_at=list(status.get("resumed_at") or []),
+        events=events,
+        candidates=candidates,
     )
     if kind != "complete":
         run.warnings.append(f"{path}: {detail}")

@@ -718,7 +718,7 @@ def test_the_report_checks_each_max_reward_decision_against_the_independent_eval
 def test_the_gate_parts_from_fifo_at_its_first_reject_or_its_first_eviction_of_a_younger_member() -> None:
     """gate.csv's first_unlike_fifo_iteration: where a max-reward run's menagerie stops being the naive
     run's."""
-    from marl_sp.evidence import first_unlike_fifo
+    from marl_sp.selfplay.gates import first_unlike_fifo
 
     def log(*events: tuple[int, str, int]) -> list[dict]:
         return [{"iteration": i, "event": e, "id": k} for i, e, k in events]
