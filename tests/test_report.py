@@ -775,13 +775,19 @@ def test_the_report_says_what_each_run_learned_from_and_where_it_resumed(tmp_pat
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not (RESULTS / "runs").is_dir(), reason="docs/results ships no runs yet")
-def test_docs_results_tables_are_rebuilt_from_its_shipped_runs(tmp_path: Path, monkeypatch) -> None:
-    """``make report``: every table of docs/results comes out of docs/results/runs byte for byte."""
-    monkeypatch.chdir(RESULTS.parents[1])  # the summary names its sweep dir as make report gives it
-    main(["docs/results/runs", "--out", str(tmp_path)])
+@pytest.mark.parametrize("study", [RESULTS, RESULTS / "size"], ids=["main", "size"])
+def test_docs_results_tables_are_rebuilt_from_their_shipped_runs(
+    study: Path, tmp_path: Path, monkeypatch
+) -> None:
+    """``make report`` and ``make publish-size``: every table of a study in docs/results comes out of its
+    shipped runs (``runs/``) byte for byte."""
+    if not (study / "runs").is_dir():
+        pytest.skip(f"{study} ships no runs yet")
+    root = RESULTS.parents[1]
+    monkeypatch.chdir(root)  # the summary names its sweep dir as make gives it
+    main([str((study / "runs").relative_to(root)), "--out", str(tmp_path)])
     for name in TABLES:
-        assert (tmp_path / name).read_text() == (RESULTS / name).read_text(), name
+        assert (tmp_path / name).read_text() == (study / name).read_text(), name
 
 
 # ---------------------------------------------------------------- the menagerie-size study

@@ -24,7 +24,7 @@ total_env_steps: 100000
 # (extra_env_steps), like the gate's evaluation episodes.
 # Every gated candidate is kept, with the prey it was evaluated against (1.55 MB each, 54 MB a self-play run;
 # docs/selfplay.md), for `python -m marl_sp.evaluate candidates`: the gate's scores against an independent
-# evaluation (make reproduce runs it for the max-reward runs: 280,000 env steps a run, about 5 CPU minutes).
+# evaluation (make reproduce runs it for the max-reward runs: 100,000 env steps a run, about 95 s on one core).
 selfplay:
   equal_learning: true
   gate_every: 4
