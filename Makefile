@@ -58,16 +58,17 @@ check-lock: install  ## confirm .venv holds exactly the lock's packages
 run: install  ## the main job: max-reward self-play on map 45 (how long: docs/speed.md)
 	$(PY) -m marl_sp.train selfplay=max_reward
 
-# The fast tests run in two worker processes (pytest-xdist), one per core of the 2-core machines they are
-# sized for; the slow ones, timed runs and sweeps of their own, one at a time.
+# The tests run in two worker processes (pytest-xdist), one per core of the 2-core machines they are sized
+# for. The slow ones are handed out one at a time as workers free up (worksteal), so the longest learning
+# run overlaps the rest; they pin torch to one thread, so their arithmetic is the same at any -n.
 test: install  ## the fast tests, on two cores (slow ones: make test-slow; all: make test-all)
 	$(PY) -m pytest -m "not slow" -n 2
 
-test-slow: install  ## the slow tests: learning runs, sweeps, kill and resume
-	$(PY) -m pytest -m slow
+test-slow: install  ## the slow tests: learning runs, sweeps, kill and resume, on two cores
+	$(PY) -m pytest -m slow -n 2 --dist worksteal --durations=10
 
-test-all: install  ## every test
-	$(PY) -m pytest
+test-all: install  ## every test, on two cores
+	$(PY) -m pytest -n 2 --dist worksteal
 
 # marl_sp as a library user gets it: the wheel, built offline (the lock's setuptools, no build isolation)
 # from a copy of the sources (no build/ left in the checkout), installed without dependencies into a

@@ -28,6 +28,7 @@ mean over w iterations:
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -113,6 +114,14 @@ def iqm(scores: Any, reps: int = REPS, seed: int = SEED) -> Interval:
     x = _column(scores)
     if not x.size:
         return NAN_INTERVAL
+    return _iqm(tuple(x[:, 0].tolist()), reps, seed)
+
+
+# The bootstraps are seeded, so the same scores always give the same interval: a report asks for many
+# twice (a table and its figure), and each costs thousands of resamples.
+@functools.lru_cache(maxsize=4096)
+def _iqm(scores: tuple[float, ...], reps: int, seed: int) -> Interval:
+    x = np.array(scores).reshape(-1, 1)
     with seeded(seed):
         point, ci = rly.get_interval_estimates(
             {"x": x},
@@ -134,6 +143,12 @@ def probability_of_improvement(x: Any, y: Any, reps: int = REPS, seed: int = SEE
         return NAN_INTERVAL
     if _canonical(b) < _canonical(a):
         return flipped(probability_of_improvement(y, x, reps, seed))
+    return _probability_of_improvement(tuple(a[:, 0].tolist()), tuple(b[:, 0].tolist()), reps, seed)
+
+
+@functools.lru_cache(maxsize=4096)
+def _probability_of_improvement(x: tuple[float, ...], y: tuple[float, ...], reps: int, seed: int) -> Interval:
+    a, b = np.array(x).reshape(-1, 1), np.array(y).reshape(-1, 1)
     with seeded(seed):
         point, ci = rly.get_interval_estimates(
             {"p": [a, b]},
