@@ -59,8 +59,9 @@ run: install  ## the main job: max-reward self-play on map 45 (how long: docs/sp
 	$(PY) -m marl_sp.train selfplay=max_reward
 
 # The tests run in two worker processes (pytest-xdist), one per core of the 2-core machines they are sized
-# for. The slow ones are handed out one at a time as workers free up (worksteal), so the longest learning
-# run overlaps the rest; they pin torch to one thread, so their arithmetic is the same at any -n.
+# for. The slow ones are split between the workers and an idle worker takes over the other's unstarted ones
+# (worksteal), so the longest learning run overlaps the rest; they pin torch to one thread, so their
+# arithmetic is the same at any -n.
 test: install  ## the fast tests, on two cores (slow ones: make test-slow; all: make test-all)
 	$(PY) -m pytest -m "not slow" -n 2
 
