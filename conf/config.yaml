@@ -30,6 +30,7 @@ hydra:
   job_logging:
     handlers:
       file:
+        class: marl_sp.run.LogFileHandler  # never through a link or a hard link planted at <job>.log
         delay: true  # <job>.log only once something is logged: not by a writer refused at the lock
   callbacks:
     sweep_outcomes:  # a sweep: a signal stops every job cleanly; each job's outcome; exit 75 if one stopped

@@ -18,13 +18,12 @@ class CSVLogger:
 
     def __init__(self, path: str | os.PathLike, run_dir: str | os.PathLike | None = None) -> None:
         self.path, self.run_dir = Path(path), run_dir
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.columns: list[str] = read_csv(self.path)[0]
+        self.columns: list[str] = read_csv(self.path, self.run_dir)[0]
 
     def log(self, row: dict[str, Any]) -> None:
         new = [k for k in row if k not in self.columns]
         if new:
-            _, rows, _ = read_csv(self.path)
+            _, rows, _ = read_csv(self.path, self.run_dir)
             self.columns += new
             write_csv(self.path, self.columns, [r + [""] * len(new) for r in rows], self.run_dir)
         append_text(self.path, csv_lines([[_fmt(row.get(k)) for k in self.columns]]), self.run_dir)

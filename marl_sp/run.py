@@ -3,15 +3,19 @@
 Everything that reads or writes a run dir goes through here, so that there is one answer to "where is
 it", "who may write it", "how far did it get" and "what of it can be trusted":
 
-- ``RunDir.writing()`` holds an exclusive lock (``filelock``) for the whole time a process writes there; a
-  second writer fails at once, naming the holder's pid and host. The kernel drops the lock of a process
-  that dies, so a killed run's lock is simply taken over. Taking it also deletes the temporary files a
-  killed writer left (``.*.tmp``). A lock file deleted or replaced under its writer would let a second
-  writer in: the writer checks it before each iteration's writes (``check_lock``) and stops.
+- ``RunDir.writing()`` holds an exclusive lock (``flock`` on ``.lock``) for the whole time a process writes
+  there; a second writer fails at once, naming the holder's pid and host. The kernel drops the lock of a
+  process that dies, so a killed run's lock is simply taken over. Taking it also deletes the temporary
+  files a killed writer left (``.*.tmp``). A lock file deleted or replaced under its writer would let a
+  second writer in: the writer checks it before each iteration's writes (``check_lock``) and stops.
 - ``atomic_path`` is the one way anything here is written: into a temporary name next to the target,
-  flushed, then renamed over it, so a kill at any moment leaves the old version or the new one.
-- a run dir may come from someone else: every write or delete in it (``inside``) first follows the links
-  on the way and refuses a path that leaves the run dir, so a link planted there writes nothing outside.
+  flushed, then renamed over it, so a kill at any moment leaves the old version or the new one, and a hard
+  link planted at the name keeps its other file's content. Logs are appended to only when they are files
+  of their own (one name), and a writer keeps each log open from its first line (``RunDir.append``).
+- a run dir may come from someone else: every write, delete or read in it first follows the links on the
+  way and refuses a path that leaves the run dir (``inside``), then reaches the file from the run dir's own
+  descriptor, one folder at a time, following no link (``_folder``): a name swapped for a link between the
+  check and the use makes the use fail, never land outside.
 - ``RunDir.truncate_logs`` cuts every log (``metrics.csv``, ``menagerie.jsonl``) back to a checkpoint's
   iteration and drops lines torn by a kill, so a resumed run neither loses nor repeats an entry.
 - checkpoints hold plain data only and load with ``torch.load(weights_only=True)``; a file that does not
@@ -21,30 +25,34 @@ it", "who may write it", "how far did it get" and "what of it can be trusted":
   ``report`` and ``evaluate``.
 - a run dir may come from someone else: every file in it is read through ``read_file``, which takes
   regular files only (no device, FIFO or link out of the run dir) within a size bound, and a file that is
-  too large, too deeply nested or not what it should be is a ``RunDirError`` naming it.
+  too large, too deeply nested or not what it should be is a ``RunDirError`` naming it. YAML is read
+  without aliases (``parse_yaml``: a few hundred bytes of nested aliases would expand to gigabytes).
   ``marl_sp.runs.find_runs`` lists such a run as unreadable, with that message, and reads the others.
 """
 
 from __future__ import annotations
 
 import csv
+import errno
+import fcntl
 import io
 import json
+import logging
 import math
 import os
 import shutil
 import socket
 import stat
+import sys
 import time
 import uuid
 import zipfile
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
 import torch
-from filelock import FileLock, Timeout
 from omegaconf import OmegaConf
 
 from marl_sp.building import check_value
@@ -93,6 +101,18 @@ MAX_DEPTH = 32
 
 
 # ---------------------------------------------------------------- writing safely
+#
+# Every file of a run dir is reached from a descriptor of the run dir itself, one folder at a time, never
+# following a link (``O_NOFOLLOW``): a path swapped for a link between the check and the use makes the
+# use fail, not land elsewhere. Files are replaced by a rename in their folder (so a planted hard link's
+# other name keeps its content) and appended to only when they have no other name.
+
+_DIR_FLAGS = os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC
+#: Where a folder's descriptor can be named as a path (Linux): tools that take a path (``torch.save``,
+#: ``savefig``, ``TensorDict.memmap``) then write into that very folder, whatever its name leads to now.
+_FD_PATHS = Path("/proc/self/fd").is_dir()
+#: The run dirs this process writes (``RunDir.writing``): their descriptors, taken once, by absolute path.
+_writers: dict[str, RunDir] = {}
 
 
 def inside(root: str | os.PathLike | None, path: str | os.PathLike) -> Path:
@@ -115,43 +135,164 @@ def inside(root: str | os.PathLike | None, path: str | os.PathLike) -> Path:
     return path
 
 
+def _swapped(path: Path, root: Path | str, link: bool = True) -> LinkLeavesRunDir:
+    """A folder on the way to ``path`` in ``root`` that is a link now (it changed since ``inside`` looked),
+    or a file where a folder belongs."""
+    if not link:
+        return LinkLeavesRunDir(f"{path}: a folder on its way in {root} is a file: nothing is written there")
+    return LinkLeavesRunDir(
+        f"{path} changed into a link while it was being opened in {root}: nothing is written, deleted or "
+        "read through it; remove the link"
+    )
+
+
+def _open_root(root: Path) -> int:
+    """A descriptor of the run dir ``root``: the one its writer holds, else ``root`` opened now (created
+    if missing: the user's own path, whose links are theirs)."""
+    holder = _writers.get(os.path.abspath(root))
+    if holder is not None and holder._fd is not None:
+        return os.dup(holder._fd)
+    root.mkdir(parents=True, exist_ok=True)
+    return os.open(root, _DIR_FLAGS)
+
+
+def _walk(fd: int, parts: tuple[str, ...], create: bool, shown: Path, root: Path | str) -> int:
+    """The folder ``parts`` below the open folder ``fd`` (which is closed), opened one name at a time
+    without following links; missing folders are made when ``create``."""
+    for part in parts:
+        try:
+            try:
+                child = os.open(part, _DIR_FLAGS | os.O_NOFOLLOW, dir_fd=fd)
+            except FileNotFoundError:
+                if not create:
+                    raise
+                with suppress(FileExistsError):
+                    os.mkdir(part, dir_fd=fd)
+                child = os.open(part, _DIR_FLAGS | os.O_NOFOLLOW, dir_fd=fd)
+        except OSError as err:
+            if err.errno not in (errno.ELOOP, errno.ENOTDIR):
+                raise
+            raise _swapped(shown, root, link=err.errno == errno.ELOOP) from None  # O_NOFOLLOW met a link
+        finally:
+            os.close(fd)
+        fd = child
+    return fd
+
+
+def _folder(
+    path: str | os.PathLike, root: str | os.PathLike | None, create: bool = True, follow_last: bool = False
+) -> tuple[int, str]:
+    """(a descriptor of ``path``'s folder, ``path``'s name in it): the folder is reached from the run dir
+    ``root`` without following links once ``inside`` has checked where they lead (links that stay in the
+    run dir are followed by that check); ``follow_last``: the name is resolved too (a read)."""
+    path = inside(root, path)
+    if root is None:
+        parent = Path(os.path.abspath(path.parent))
+        if create:
+            parent.mkdir(parents=True, exist_ok=True)
+        return os.open(parent, _DIR_FLAGS), path.name
+    root = Path(root)
+    real_root = root.resolve()
+    target = path.resolve() if follow_last else path.parent.resolve() / path.name
+    if target == real_root:
+        raise IsADirectoryError(f"{path} is the run dir {root} itself, not a file in it")
+    try:
+        parts = target.relative_to(real_root).parts
+    except ValueError:  # a link changed since inside() followed it
+        raise _swapped(path, root) from None
+    return _walk(_open_root(root), parts[:-1], create, path, root), parts[-1]
+
+
+def _at(fd: int, name: str, shown: Path) -> Path:
+    """A path for tools that take one: through the folder's descriptor where the system names one."""
+    return Path(f"/proc/self/fd/{fd}/{name}") if _FD_PATHS else shown.parent / name
+
+
 @contextmanager
 def atomic_path(path: str | os.PathLike, root: str | os.PathLike | None = None) -> Iterator[Path]:
     """A temporary path next to ``path`` to write a file or a folder at; renamed over ``path`` on success.
 
     The temporary is flushed to disk before the rename, so after a crash a file ``path`` is either its
-    old content or the new one; a failed write leaves ``path`` as it was and removes the temporary. A
-    folder cannot be renamed over another: an old one is removed first (only the menagerie replaces
-    folders, and only the void ones of a run killed after its checkpoint). ``root``: the run dir
-    ``path`` must stay in (``inside``).
+    old content or the new one; a failed write leaves ``path`` as it was and removes the temporary. The
+    rename replaces the name, never what it leads to: a link or a hard link planted there keeps the file
+    it names. A folder cannot be renamed over another: an old one is removed first (only the menagerie
+    replaces folders, and only the void ones of a run killed after its checkpoint). ``root``: the run dir
+    ``path`` must stay in (``inside``), reached from its descriptor (``_folder``).
     """
-    path = inside(root, path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}{TMP_SUFFIX}")
+    path = Path(path)
+    fd, name = _folder(path, root)
+    tmp = f".{name}.{uuid.uuid4().hex[:8]}{TMP_SUFFIX}"
     try:
-        yield tmp
-        for file in [tmp] if tmp.is_file() else [p for p in tmp.rglob("*") if p.is_file()]:
-            fd = os.open(file, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-        if path.is_dir():
-            delete(path, root)
-        os.replace(tmp, path)
+        yield _at(fd, tmp, path)
+        _fsync_tree(fd, tmp)
+        with suppress(FileNotFoundError):
+            if stat.S_ISDIR(os.stat(name, dir_fd=fd, follow_symlinks=False).st_mode):
+                shutil.rmtree(name, dir_fd=fd)
+        os.replace(tmp, name, src_dir_fd=fd, dst_dir_fd=fd)
+        _forget_log(root, path)
     except BaseException:
-        delete(tmp)
+        _remove(fd, tmp)
         raise
+    finally:
+        os.close(fd)
+
+
+def _fsync_tree(fd: int, name: str) -> None:
+    """Flush the file ``name`` in the folder ``fd``, or every file of the folder ``name``, to disk."""
+    info = os.stat(name, dir_fd=fd, follow_symlinks=False)
+    if stat.S_ISREG(info.st_mode):
+        file = os.open(name, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC, dir_fd=fd)
+        try:
+            os.fsync(file)
+        finally:
+            os.close(file)
+    elif stat.S_ISDIR(info.st_mode):
+        sub = os.open(name, _DIR_FLAGS | os.O_NOFOLLOW, dir_fd=fd)
+        try:
+            for entry in os.listdir(sub):
+                _fsync_tree(sub, entry)
+        finally:
+            os.close(sub)
+
+
+def _remove(fd: int, name: str) -> None:
+    """Remove the file, link (never what it leads to) or folder ``name`` of the folder ``fd``, if any."""
+    try:
+        if stat.S_ISDIR(os.stat(name, dir_fd=fd, follow_symlinks=False).st_mode):
+            shutil.rmtree(name, dir_fd=fd, ignore_errors=True)
+        else:
+            os.unlink(name, dir_fd=fd)
+    except FileNotFoundError:
+        pass
 
 
 def delete(path: str | os.PathLike, root: str | os.PathLike | None = None) -> None:
     """Remove a file, a link (never what it leads to) or a folder, if there is one; ``root``: the run dir
     ``path`` must stay in (``inside``)."""
-    path = inside(root, path)
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path, ignore_errors=True)
-    else:
-        path.unlink(missing_ok=True)
+    try:
+        fd, name = _folder(path, root, create=False)
+    except FileNotFoundError:
+        return
+    try:
+        _remove(fd, name)
+        _forget_log(root, Path(path))
+    finally:
+        os.close(fd)
+
+
+def make_folder(path: str | os.PathLike, root: str | os.PathLike | None = None) -> Path:
+    """Make the folder ``path`` and those above it (if missing); ``path``. In the run dir ``root`` each
+    one is made from the folder above's descriptor, following no link (``_folder``)."""
+    path = Path(path)
+    if root is None or os.path.abspath(path) == os.path.abspath(root):
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+    fd, name = _folder(path, root)
+    try:
+        os.close(_walk(os.dup(fd), (name,), True, path, root))
+    finally:
+        os.close(fd)
+    return path
 
 
 def output_root(out: str | os.PathLike, sources: list[str | os.PathLike]) -> Path | None:
@@ -177,14 +318,88 @@ def write_text(path: str | os.PathLike, text: str, root: str | os.PathLike | Non
         tmp.write_text(text)
 
 
+def save_figure(fig: Any, path: Path, root: Path | None = None) -> Path:
+    """``fig`` written to ``path`` through ``atomic_path`` (``root``: the run or sweep dir it must stay in),
+    so a file linked at ``path`` keeps its content; in the format ``path``'s suffix names (the temporary's
+    name does not end with it)."""
+    with atomic_path(path, root) as tmp:
+        fig.savefig(tmp, dpi=120, format=Path(path).suffix.lstrip("."))
+    return path
+
+
+def open_in_place(
+    fd: int, name: str, shown: str | os.PathLike, flags: int = os.O_WRONLY | os.O_APPEND
+) -> int:
+    """``name`` of the folder ``fd`` opened with ``flags`` (created if missing) to be written in place: a
+    regular file with no other name, never through a link; anything else is ``LinkLeavesRunDir`` naming
+    ``shown``. A file that cannot be written at all (permissions, a read-only disk) is the OSError."""
+    try:
+        file = os.open(name, flags | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644, dir_fd=fd)
+    except OSError as err:
+        if isinstance(err, PermissionError) or err.errno == errno.EROFS:
+            raise
+        raise LinkLeavesRunDir(
+            f"{shown} is a link or not a file ({err.strerror}): nothing is written in it"
+        ) from None
+    info = os.fstat(file)
+    if not stat.S_ISREG(info.st_mode) or info.st_nlink != 1:
+        os.close(file)
+        raise LinkLeavesRunDir(
+            f"{shown} has {info.st_nlink} names (a hard link to another file): it is written in place, so it "
+            "must be a file of its own; remove it"
+        )
+    return file
+
+
 def append_text(path: str | os.PathLike, text: str, root: str | os.PathLike | None = None) -> None:
-    """Append ``text`` to a log, flushed to disk; ``root``: the run dir it must stay in (``inside``)."""
-    path = inside(root, path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("a", newline="") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
+    """Append ``text`` to a log, flushed to disk; ``root``: the run dir it must stay in (``inside``). In a
+    run dir this process writes, the log stays open from its first line on (``RunDir.append``): a swap of
+    its name cannot take a line elsewhere or lose it."""
+    holder = _writers.get(os.path.abspath(root)) if root is not None else None
+    if holder is not None:
+        holder.append(Path(path), text)
+        return
+    fd, name = _folder(path, root)
+    try:
+        file = open_in_place(fd, name, path)
+    finally:
+        os.close(fd)
+    try:
+        _write_all(file, text.encode())
+    finally:
+        os.close(file)
+
+
+def _write_all(file: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(file, view) :]
+    os.fsync(file)
+
+
+def _forget_log(root: str | os.PathLike | None, path: Path) -> None:
+    """A log replaced or deleted: its writer's open descriptor is of the old file, so drop it."""
+    holder = _writers.get(os.path.abspath(root)) if root is not None else None
+    if holder is not None:
+        holder._close_log(path)
+
+
+class LogFileHandler(logging.FileHandler):
+    """``logging.FileHandler`` for a job's log in its run dir (``hydra.job_logging`` in conf/config.yaml):
+    the file is appended to only if it is one of its own, never through a link (``open_in_place``);
+    otherwise the log says so once on stderr and goes nowhere (the run itself goes on)."""
+
+    def _open(self):
+        path = Path(self.baseFilename)
+        fd = os.open(path.parent, _DIR_FLAGS)
+        try:
+            file = open_in_place(fd, path.name, path)
+        except LinkLeavesRunDir as err:
+            print(f"warning: the job's log is not written: {err}", file=sys.stderr)
+            return open(os.devnull, "a")  # noqa: SIM115 (the handler closes its stream)
+        finally:
+            os.close(fd)
+        return os.fdopen(file, "a", encoding=self.encoding, errors=self.errors)
 
 
 # ---------------------------------------------------------------- reading within bounds
@@ -193,24 +408,32 @@ def append_text(path: str | os.PathLike, text: str, root: str | os.PathLike | No
 def read_file(path: str | os.PathLike, limit: int, root: str | os.PathLike | None = None) -> bytes:
     """The bytes of ``path``, a regular file of at most ``limit`` bytes inside the folder ``root`` (its own
     folder by default); anything else (a device, a FIFO, a folder, a link out of ``root``, a larger file)
-    is a ``RunDirError`` naming it, raised before anything is read. A missing file is FileNotFoundError."""
+    is a ``RunDirError`` naming it, raised before anything is read. A missing file is FileNotFoundError.
+    The file is opened from ``root``'s descriptor without following links (``_folder``), so that a swap
+    after the check cannot lead the read out."""
     path = Path(path)
     root = Path(root) if root is not None else path.parent
     try:
-        inside(root, path)
+        fd, name = _folder(path, root, create=False, follow_last=True)
     except LinkLeavesRunDir:
         raise RunDirError(
             f"{path} is a link out of {root}: a run dir's files are read only inside it"
         ) from None
+    except (FileNotFoundError, IsADirectoryError):
+        raise
+    except OSError as err:
+        raise RunDirError(f"{path} cannot be opened ({err.strerror})") from None
     try:
         # O_NONBLOCK: opening a FIFO for reading would otherwise wait for a writer
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+        file = os.open(name, os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW | os.O_CLOEXEC, dir_fd=fd)
     except FileNotFoundError:
         raise
     except OSError as err:
         raise RunDirError(f"{path} cannot be opened ({err.strerror})") from None
-    with os.fdopen(fd, "rb") as f:
-        info = os.fstat(fd)
+    finally:
+        os.close(fd)
+    with os.fdopen(file, "rb") as f:
+        info = os.fstat(file)
         if not stat.S_ISREG(info.st_mode):
             raise RunDirError(f"{path} is not a regular file (a device, FIFO, socket or folder)")
         if info.st_size > limit:
@@ -394,9 +617,13 @@ def append_jsonl(
 class RunDir:
     """The files of one training run, and the rules for writing them."""
 
-    def __init__(self, path: str | os.PathLike) -> None:
+    def __init__(self, path: str | os.PathLike, within: str | os.PathLike | None = None) -> None:
         self.path = Path(path)
+        #: the folder the run dir must lie in without a link on the way (a sweep job's: its sweep dir)
+        self.within = Path(within) if within is not None else None
         self._held: tuple[int, int] | None = None  # (device, inode) of the lock file while writing()
+        self._fd: int | None = None  # the run dir's own descriptor while writing()
+        self._logs: dict[str, int] = {}  # the logs appended to while writing(), open from their first line
 
     # ------------------------------------------------------------------ layout
     @property
@@ -441,21 +668,65 @@ class RunDir:
     def writing(self) -> Iterator[RunDir]:
         """Hold the run dir's lock while the block writes there; fail at once if another process does.
 
-        The lock file names its holder (pid, host, since when) for the error a second writer gets. A run
-        dir whose own parts are links leaving it is refused before anything is written (``inside``).
+        The run dir is opened once, and every file of it is reached from that descriptor while the block
+        runs (``_folder``), so that a name swapped for a link cannot redirect a write. The lock file names
+        its holder (pid, host, since when) for the error a second writer gets. A run dir whose own parts
+        are links leaving it is refused before anything is written (``inside``), and so is a sweep job's
+        run dir that a link leads out of its sweep dir (``within``).
         """
-        self.path.mkdir(parents=True, exist_ok=True)
-        layout = (self.lock_file, self.status_file, self.metrics, self.menagerie_log, self.checkpoint)
-        for part in (*layout, self.path / "menagerie", self.path / "candidates"):
-            inside(self.path, part)
-        lock = FileLock(self.lock_file, timeout=0, preserve_lock_file=True)
+        fd = self._open_own()
+        lock = None
         try:
-            lock.acquire()
-        except Timeout:
+            layout = (self.lock_file, self.status_file, self.metrics, self.menagerie_log, self.checkpoint)
+            for part in (*layout, self.path / "menagerie", self.path / "candidates", self.path / ".hydra"):
+                inside(self.path, part)
+            lock = self._take_lock(fd)
+            self._fd = fd
+            _writers[os.path.abspath(self.path)] = self
+            self.remove_leftovers()
+            yield self
+        finally:
+            if _writers.get(os.path.abspath(self.path)) is self:
+                del _writers[os.path.abspath(self.path)]
+            for file in self._logs.values():
+                os.close(file)
+            self._logs.clear()
+            self._fd = self._held = None
+            if lock is not None:
+                os.close(lock)  # releases the lock
+            os.close(fd)
+
+    def _open_own(self) -> int:
+        """A descriptor of the run dir, made if missing; under ``within``, reached from it without links."""
+        if self.within is None:
+            self.path.mkdir(parents=True, exist_ok=True)
+            return os.open(self.path, _DIR_FLAGS)
+        within, path = Path(os.path.abspath(self.within)), Path(os.path.abspath(self.path))
+        if not path.is_relative_to(within) or path == within:
+            raise ValueError(f"the run dir {self.path} does not lie in the folder {self.within}")
+        within.mkdir(parents=True, exist_ok=True)
+        try:
+            return _walk(os.open(within, _DIR_FLAGS), path.relative_to(within).parts, True, path, within)
+        except LinkLeavesRunDir:
+            raise LinkLeavesRunDir(
+                f"{self.path} is reached through a link (or a file) in {self.within}: a job's run dir is a "
+                "folder of its sweep dir, so nothing is written there; remove the link"
+            ) from None
+
+    def _take_lock(self, fd: int) -> int:
+        """The lock file, opened (never through a link, never one with another name) and locked; its
+        holder's name written in it. A run dir another process holds is ``RunDirLocked``."""
+        lock = open_in_place(fd, self.lock_file.name, self.lock_file, os.O_RDWR)
+        info = os.fstat(lock)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
             try:
-                holder = parse_json(read_text(self.lock_file) or "{}", self.lock_file)
+                holder = parse_json(os.pread(lock, MAX_TEXT_BYTES, 0).decode() or "{}", self.lock_file)
             except (OSError, ValueError, RunDirError):
                 holder = {}
+            finally:
+                os.close(lock)
             holder = holder if isinstance(holder, dict) else {}
             raise RunDirLocked(
                 f"{self.path} is being written by another run (pid {holder.get('pid', '?')} on host "
@@ -463,19 +734,31 @@ class RunDir:
                 f"choose another run dir. Do not delete {self.lock_file.name} while that run lives: a second "
                 "writer would mix its logs and checkpoints with the first one's"
             ) from None
-        try:
-            # the holder's name in the lock file itself: the one file a second writer can trust to be
-            # about the current holder (a dead holder's lock, with its stale name, is simply taken over)
-            owner = {"pid": os.getpid(), "host": socket.gethostname(), "since": _now()}
-            with open(self.lock_file, "w") as f:
-                f.write(json.dumps(owner))
-                held = os.fstat(f.fileno())
-            self._held = (held.st_dev, held.st_ino)
-            self.remove_leftovers()
-            yield self
-        finally:
-            self._held = None
-            lock.release()
+        # the holder's name in the lock file itself: the one file a second writer can trust to be about the
+        # current holder (a dead holder's lock, with its stale name, is simply taken over)
+        owner = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "since": _now()})
+        os.ftruncate(lock, 0)
+        os.pwrite(lock, owner.encode(), 0)
+        self._held = (info.st_dev, info.st_ino)
+        return lock
+
+    def append(self, path: Path, text: str) -> None:
+        """Append ``text`` to the log ``path`` of this run dir, which stays open from its first line until
+        ``writing()`` ends (or the log is replaced): its lines go to that file whatever its name leads to."""
+        key = os.path.abspath(path)
+        file = self._logs.get(key)
+        if file is None:
+            fd, name = _folder(path, self.path)
+            try:
+                file = self._logs[key] = open_in_place(fd, name, path)
+            finally:
+                os.close(fd)
+        _write_all(file, text.encode())
+
+    def _close_log(self, path: Path) -> None:
+        file = self._logs.pop(os.path.abspath(path), None)
+        if file is not None:
+            os.close(file)
 
     def check_lock(self) -> None:
         """Fail (``LockLost``) unless the lock file this process took in ``writing()`` is still in place.
@@ -484,7 +767,9 @@ class RunDir:
         lock on a new file of the same name. One ``stat``, cheap enough before every iteration's writes.
         """
         try:
-            now = os.stat(self.lock_file)
+            if self._fd is None:
+                raise FileNotFoundError
+            now = os.stat(self.lock_file.name, dir_fd=self._fd, follow_symlinks=False)
         except FileNotFoundError:
             now = None
         if self._held is None or now is None or (now.st_dev, now.st_ino) != self._held:
@@ -496,15 +781,25 @@ class RunDir:
 
     def is_being_written(self) -> bool:
         """Whether some process holds the run dir's lock now."""
-        if not self.lock_file.exists():
+        try:
+            fd, name = _folder(self.lock_file, self.path, create=False)
+        except (OSError, LinkLeavesRunDir):
             return False
         try:
-            with FileLock(self.lock_file, timeout=0, preserve_lock_file=True):
-                return False
-        except Timeout:
-            return True
-        except OSError:  # a read-only copy of a run dir: nobody writes there
+            lock = os.open(name, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, dir_fd=fd)
+        except OSError:  # none, or a link: nobody's lock
             return False
+        finally:
+            os.close(fd)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return False
+        except BlockingIOError:
+            return True
+        except OSError:  # a copy where locks are not kept: nobody writes there
+            return False
+        finally:
+            os.close(lock)
 
     def remove_leftovers(self) -> None:
         """Delete what writers killed mid-write left: temporaries of ``atomic_path``, and those of older
@@ -715,17 +1010,38 @@ def read_config(run_dir: RunDir) -> tuple[Any, Path]:
     checkpoint's; a run dir with neither is a ``RunDirError``. Nothing in it is built here."""
     path = run_dir.hydra_config
     if path.exists():
-        text = read_text(path, root=run_dir.path)
-        try:
-            config = OmegaConf.to_container(OmegaConf.create(text), resolve=False)
-        except RecursionError:
-            raise _too_deep(path) from None
-        except Exception as err:  # malformed YAML fails in many ways
-            raise RunDirError(f"{path} cannot be read as a configuration ({type(err).__name__})") from None
-        check_depth(config, path)
-        return config, path
+        return parse_yaml(read_text(path, root=run_dir.path), path), path
     if run_dir.checkpoint.exists():
         return load_checkpoint(run_dir.checkpoint, root=run_dir.path)["config"], run_dir.checkpoint
     raise RunDirError(
         f"{run_dir.path} holds no configuration (in run.json, .hydra/config.yaml or a checkpoint)"
     )
+
+
+def parse_yaml(text: str, path: str | os.PathLike) -> Any:
+    """YAML text of ``path`` as plain data, read as OmegaConf reads it but without aliases (each one a copy
+    of its anchor, so that nesting them multiplies the size); interpolations stay strings, unresolved. A
+    file that is not such YAML is a ``RunDirError`` naming it."""
+    import yaml
+    from omegaconf._utils import get_yaml_loader
+
+    class NoAliases(get_yaml_loader()):
+        def compose_node(self, parent: Any, index: Any) -> Any:
+            if self.check_event(yaml.AliasEvent):
+                mark = self.peek_event().start_mark
+                raise RunDirError(
+                    f"{path} uses a YAML alias (line {mark.line + 1}): a run dir's YAML is read without them"
+                )
+            return super().compose_node(parent, index)
+
+    try:
+        data = yaml.load(text, Loader=NoAliases)  # noqa: S506 (a SafeLoader: plain data only)
+        config = OmegaConf.to_container(OmegaConf.create(data if data is not None else {}), resolve=False)
+    except RunDirError:
+        raise
+    except RecursionError:
+        raise _too_deep(path) from None
+    except Exception as err:  # malformed YAML fails in many ways
+        raise RunDirError(f"{path} cannot be read as a configuration ({type(err).__name__})") from None
+    check_depth(config, path)
+    return config

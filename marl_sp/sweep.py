@@ -25,10 +25,10 @@ from pathlib import Path
 from typing import Any
 
 from hydra.experimental.callback import Callback
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from torchrl.checkpoint import StopOnSignal
 
-from marl_sp.run import EXIT_STOPPED, write_text
+from marl_sp.run import EXIT_STOPPED, delete, read_text, write_text
 from marl_sp.runs import find_runs
 
 STOP_FILE = ".stop"
@@ -45,7 +45,7 @@ def stop_file(sweep_dir: str | os.PathLike) -> Path:
 def stop_reason(path: Path) -> str | None:
     """Why the sweep was stopped (e.g. "SIGTERM to the sweep"), or None while it was not."""
     try:
-        return path.read_text().strip() or "stopped"
+        return read_text(path).strip() or "stopped"
     except FileNotFoundError:
         return None
 
@@ -53,7 +53,7 @@ def stop_reason(path: Path) -> str | None:
 def request_stop(sweep_dir: str | os.PathLike, signal_name: str) -> None:
     """Ask every job of the sweep to stop at its next iteration boundary, and the queued ones not to start."""
     if stop_reason(stop_file(sweep_dir)) is None:
-        write_text(stop_file(sweep_dir), f"{signal_name} to the sweep\n")
+        write_text(stop_file(sweep_dir), f"{signal_name} to the sweep\n", sweep_dir)
         print(
             f"\n{signal_name}: the sweep stops; each job checkpoints at its iteration boundary, queued jobs "
             "do not start (a second signal interrupts at once)",
@@ -91,7 +91,15 @@ class SweepOutcomes(Callback):
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         sweep_dir = Path(str(config.hydra.sweep.dir))
-        stop_file(sweep_dir).unlink(missing_ok=True)  # asked of an earlier run of this sweep: done with
+        try:
+            delete(stop_file(sweep_dir), sweep_dir)  # asked of an earlier run of this sweep: done with
+            # Hydra's sweeper writes multirun.yaml in place, following whatever the name leads to: a file
+            # of the sweep's own there first (a link planted there removed, never what it leads to; a hard
+            # link's other file kept by the rename) is what it then writes into
+            delete(sweep_dir / "multirun.yaml")
+            write_text(sweep_dir / "multirun.yaml", OmegaConf.to_yaml(config), sweep_dir)
+        except OSError as err:  # a callback's exception is only a warning to Hydra, which would go on
+            sys.exit(f"error: {err}")
         stop = StopOnSignal(
             (signal.SIGTERM, signal.SIGINT), on_request=lambda name: request_stop(sweep_dir, name)
         )
