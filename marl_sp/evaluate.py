@@ -13,6 +13,11 @@ policy is better against everyone's.
 plays every candidate the gate judged in runs that kept them (``selfplay.keep_candidates``) again, against
 the policies the gate's evaluation played it against, in seeded episodes disjoint from the gate's, and
 writes ``candidates.csv`` in each run dir (``candidates``).
+
+A run whose checkpoint, configuration or policies cannot be read, whatever is wrong in it, is left out with
+a warning line naming it and why, and the others are played (an error only when none is left). The output
+folder is made, and checked to take files, before any game; every file goes through
+``marl_sp.run.atomic_path`` (a temporary renamed over the old name: a file linked there keeps its content).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -41,14 +47,15 @@ from marl_sp.run import (
     CANDIDATE_FIELDS,
     RunDir,
     RunDirLocked,
+    atomic_path,
     csv_lines,
     inside,
     markdown_text,
-    output_root,
+    save_figure,
     write_csv,
     write_text,
 )
-from marl_sp.runs import Run, find_runs, usable_runs
+from marl_sp.runs import Run, each_usable, find_runs, usable_runs, writable_output
 from marl_sp.selfplay.menagerie import CandidateArchive
 from marl_sp.selfplay.rewards import REWARDS, EvaluationReward, RewardContext, reward_node
 from marl_sp.stored import check_stored, check_uninterpolated
@@ -215,15 +222,17 @@ def write_outputs(
     def output(name: str) -> Path:
         return inside(root, out / name)
 
-    inside(root, out).mkdir(parents=True, exist_ok=True)
     fields = [k for k in results[0] if not k.startswith("per_episode_")]
-    write_text(output("crossplay.csv"), csv_lines([fields, *[[r[k] for k in fields] for r in results]]))
+    table = csv_lines([fields, *[[r[k] for k in fields] for r in results]])
+    write_text(output("crossplay.csv"), table, root)
     ranked = [
         [side, name, mu, sigma, mu - 3 * sigma]
         for side, table in rated.items()
         for name, (mu, sigma) in sorted(table.items(), key=lambda kv: -(kv[1][0] - 3 * kv[1][1]))
     ]
-    write_text(output("ratings.csv"), csv_lines([["side", "policy", "mu", "sigma", "ordinal"], *ranked]))
+    write_text(
+        output("ratings.csv"), csv_lines([["side", "policy", "mu", "sigma", "ordinal"], *ranked]), root
+    )
     row_side, column_side = setup.sides
     rows = list(dict.fromkeys(r[row_side] for r in results))
     columns = list(dict.fromkeys(r[column_side] for r in results))
@@ -248,23 +257,25 @@ def write_outputs(
     if grouped:
         lines += _by_group_lines(grouped, setup)
         table = [[r.get(k, "") for k in GROUP_FIELDS] for r in grouped]
-        write_text(output("crossplay_groups.csv"), csv_lines([list(GROUP_FIELDS), *table]))
+        write_text(output("crossplay_groups.csv"), csv_lines([list(GROUP_FIELDS), *table]), root)
     lines += ["## OpenSkill ratings (ordinal = mu - 3 sigma)", ""]
     for side, table in rated.items():
         lines += [f"| {side} | mu | sigma | ordinal |", "|---|---:|---:|---:|"]
         for name, (mu, sigma) in sorted(table.items(), key=lambda kv: -(kv[1][0] - 3 * kv[1][1])):
             lines.append(f"| {markdown_text(name)} | {mu:.2f} | {sigma:.2f} | {mu - 3 * sigma:.2f} |")
         lines.append("")
-    write_text(output("crossplay.md"), "\n".join(lines))
-    heatmap(rows, columns, cell, setup, output("crossplay.png"))
+    write_text(output("crossplay.md"), "\n".join(lines), root)
+    heatmap(rows, columns, cell, setup, output("crossplay.png"), root)
     names = ("crossplay.csv", "ratings.csv", "crossplay.md", "crossplay.png")
     return [out / n for n in names] + ([out / "crossplay_groups.csv"] if grouped else [])
 
 
-def heatmap(rows: list[str], columns: list[str], cell: dict, setup: CrossPlay, path: Path) -> None:
+def heatmap(
+    rows: list[str], columns: list[str], cell: dict, setup: CrossPlay, path: Path, root: Path | None = None
+) -> None:
     """The ranking score of every pair. The colour scale spans the trained policies' block: the reference
     players (random play is far weaker than anything trained) sit apart, after a white line, their cells
-    clipped to the scale's ends with the exact numbers written in."""
+    clipped to the scale's ends with the exact numbers written in. ``root``: as ``write_outputs``'s."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -302,12 +313,20 @@ def heatmap(rows: list[str], columns: list[str], cell: dict, setup: CrossPlay, p
             ax.text(j, i, f"{value:,.0f}", ha="center", va="center", color="w" if value < middle else "k")
     fig.colorbar(image, ax=ax, label=f"{short.replace('_', ' ')} (scale: trained policies)")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, root)
     plt.close(fig)
 
 
-def render_gif(env, policies: dict, path: str | Path, steps: int | None = None, every: int = 2) -> Path:
-    """One episode of world 0 as a GIF (MAgent2's renderer, its off-map attack events filtered out)."""
+def render_gif(
+    env,
+    policies: dict,
+    path: str | Path,
+    steps: int | None = None,
+    every: int = 2,
+    root: str | Path | None = None,
+) -> Path:
+    """One episode of world 0 as a GIF (MAgent2's renderer, its off-map attack events filtered out),
+    written through ``atomic_path`` (``root``: the run dir it must stay in)."""
     from PIL import Image
 
     world = env.worlds[0]
@@ -336,8 +355,8 @@ def render_gif(env, policies: dict, path: str | Path, steps: int | None = None, 
             td = policy(td)
             _, td = env.step_and_maybe_reset(td)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    frames[0].save(path, save_all=True, append_images=frames[1:], duration=80 * every, loop=0)
+    with atomic_path(path, root) as tmp:  # GIF named: the temporary's suffix is not .gif
+        frames[0].save(tmp, "GIF", save_all=True, append_images=frames[1:], duration=80 * every, loop=0)
     return path
 
 
@@ -440,7 +459,8 @@ def candidates_main(argv: list[str] | None = None) -> list[Path]:
     """``python -m marl_sp.evaluate candidates ...``: ``candidates.csv`` in every complete self-play run
     given (or found below a sweep dir given) that kept its candidates, written while holding the run dir's
     lock. A run whose ``candidates.csv`` already holds every candidate at these settings is skipped, so a
-    command cut short is run again to finish."""
+    command cut short is run again to finish; one whose candidates cannot be read or played is left out,
+    named in a warning line, and the others are evaluated."""
     parser = argparse.ArgumentParser(
         prog="python -m marl_sp.evaluate candidates",
         description="Evaluate every candidate the gate judged again, in episodes disjoint from the gate's",
@@ -463,8 +483,9 @@ def candidates_main(argv: list[str] | None = None) -> list[Path]:
         raise FileNotFoundError(
             f"no complete self-play run in {args.runs} kept its candidates (selfplay.keep_candidates=true)"
         )
-    written = []
-    for run in kept:
+
+    def evaluate_run(run: Run) -> Path | None:
+        """The run's ``candidates.csv``, written; None where it is complete already or being written."""
         run_dir = RunDir(run.path)
         try:
             evaluation = independent_evaluation(run.config, args.episodes, args.worlds, args.seed)
@@ -473,7 +494,7 @@ def candidates_main(argv: list[str] | None = None) -> list[Path]:
         planned = [(c["group"], c["id"], evaluation.episodes, evaluation.seed) for c in gated_candidates(run)]
         if [(r["group"], r["id"], r["episodes"], r["seed"]) for r in run.candidates] == planned:
             print(f"complete, skipped: {run_dir.candidates}", file=sys.stderr)
-            continue
+            return None
         start, cpu = time.perf_counter(), time.process_time()
         try:
             with run_dir.writing():  # no training run resumes here meanwhile
@@ -482,7 +503,7 @@ def candidates_main(argv: list[str] | None = None) -> list[Path]:
                 write_csv(run_dir.candidates, list(CANDIDATE_FIELDS), table, run.path)
         except RunDirLocked as err:
             print(f"warning: {err}; left out", file=sys.stderr)
-            continue
+            return None
         steps = sum(r["episodes"] for r in rows) * (run.config["env"].get("max_cycles") or 0)
         seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
         print(
@@ -490,8 +511,11 @@ def candidates_main(argv: list[str] | None = None) -> list[Path]:
             file=sys.stderr,
         )
         print(run_dir.candidates)
-        written.append(run_dir.candidates)
-    return written
+        return run_dir.candidates
+
+    # a run whose candidates cannot be read or played is left out, named; the others are evaluated
+    done = _playable(each_usable(kept, evaluate_run, "evaluating its candidates again"))
+    return [path for _, path in done if path is not None]
 
 
 def _positive(text: str) -> int:
@@ -504,6 +528,22 @@ def _positive(text: str) -> int:
 def _cell(value):
     """A CSV cell: NaN empty, as metrics.csv writes it."""
     return "" if isinstance(value, float) and math.isnan(value) else value
+
+
+def _check_buildable(run: Run) -> None:
+    """A stored config is data: only this project's classes may be built from it, and its env is read as
+    written (no interpolation in it is resolved)."""
+    check_targets(run.config)
+    check_uninterpolated(run.config["env"])
+
+
+def _playable(checked: tuple[list[tuple[Run, Any]], list[tuple[Run, Exception]]]) -> list[tuple[Run, Any]]:
+    """What ``each_usable`` kept (it named each run left out in a warning line); with nothing kept, the
+    first run's error: all there is to say when a single run is given."""
+    kept, failed = checked
+    if not kept:
+        raise failed[0][1]
+    return kept
 
 
 def main(argv: list[str] | None = None) -> list[Path]:
@@ -533,12 +573,15 @@ def main(argv: list[str] | None = None) -> list[Path]:
             runs.append(run)
         else:
             print(f"warning: {run.path}: no checkpoint to play; left out", file=sys.stderr)
+    if not runs:
+        raise FileNotFoundError(f"no run with a checkpoint to play in {args.runs} (see the warnings above)")
     runs.sort(key=lambda r: r.name)
     out = args.out or Path(args.runs[0]) / "evaluation"
-    root = output_root(out, args.runs)  # in a run dir given: no link planted there is followed out
-    inside(root, out)  # before the games, not after
-    for run in runs:  # a stored config is data: only this project's classes may be built from it
-        check_targets(run.config)
+    # before the games, not after: in a run dir given no link planted there is followed out, and a folder
+    # that cannot be written stops it at once
+    root = writable_output(out, args.runs)
+    checked = each_usable(runs, _check_buildable, "checking what its stored config builds")
+    runs = [run for run, _ in _playable(checked)]
     env_cfg = dict(runs[0].config["env"])
     # what may differ among runs of one env: the worlds, and the global state only some models read
     same = lambda env: dict(env, seed=None, device=None, num_envs=None, return_state=None)  # noqa: E731
@@ -552,7 +595,6 @@ def main(argv: list[str] | None = None) -> list[Path]:
     env_cfg.update(
         num_envs=args.worlds, seed=args.seed, return_state=False, device="cpu", backend=backend, stagger=False
     )
-    check_uninterpolated(env_cfg)  # a stored config is read as written: nothing in it is resolved
     env = build(OmegaConf.create(env_cfg))
     task = make_task(env_cfg)
     setup = task.crossplay(env)
@@ -560,7 +602,15 @@ def main(argv: list[str] | None = None) -> list[Path]:
         raise ValueError(
             f"cross-play needs two groups that meet; env {env_cfg['name']!r} has {list(env.group_map)}"
         )
-    policies = {run.name: load_policies(run.path, env) for run in runs}
+    loaded = _playable(each_usable(runs, lambda run: load_policies(run.path, env), "loading its policies"))
+    policies = {run.name: actors for run, actors in loaded}
+    groups = {run.name: run.group for run, _ in loaded}
+    if args.gif:  # before the games, as the runs' policies
+        chosen = (
+            {g: next(iter(setup.references[g].values())) for g in setup.groups}
+            if args.gif == "reference"
+            else load_policies(args.gif, env)
+        )
     sides = {g: {label: p[g] for label, p in policies.items()} for g in setup.groups}
     if not args.no_references:
         for g in setup.groups:
@@ -569,15 +619,9 @@ def main(argv: list[str] | None = None) -> list[Path]:
     results = cross_play(
         env, rows, columns, task=task, setup=setup, episodes_per_world=args.episodes, seed=args.seed
     )
-    groups = {run.name: run.group for run in runs}
     written = write_outputs(results, ratings(results, setup), setup, out, groups, root)
     if args.gif:
-        chosen = (
-            {g: next(iter(setup.references[g].values())) for g in setup.groups}
-            if args.gif == "reference"
-            else load_policies(args.gif, env)
-        )
-        written.append(render_gif(env, chosen, inside(root, out / "episode.gif")))
+        written.append(render_gif(env, chosen, inside(root, out / "episode.gif"), root=root))
     for path in written:
         print(path)
     return written

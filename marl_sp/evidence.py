@@ -200,11 +200,11 @@ class Curve:
 
     @classmethod
     def of(cls, steps: Any, values: Any, episodes: Any = None) -> Curve:
-        """A curve from logged columns: rows with a NaN value or no episode are left out; without an
-        episodes column every row weighs one."""
+        """A curve from logged columns: rows with a missing (NaN or infinite) step, value or number of
+        episodes, or no episode, are left out; without an episodes column every row weighs one."""
         steps, values = np.asarray(steps, dtype=float), np.asarray(values, dtype=float)
         episodes = np.ones_like(values) if episodes is None else np.asarray(episodes, dtype=float)
-        keep = ~np.isnan(values) & (episodes > 0)
+        keep = np.isfinite(steps) & np.isfinite(values) & np.isfinite(episodes) & (episodes > 0)
         return cls(steps[keep], values[keep], episodes[keep])
 
     def __len__(self) -> int:

@@ -15,6 +15,11 @@ and ``gate.png``, and, for runs whose
 candidates were evaluated again (``candidates.csv``), the rank correlation of the gate's scores with that
 evaluation, and the share of the max-reward gate's decisions it makes the same way, in
 ``gate_correlation.csv``. The statistics and the verdict rules are in ``marl_sp.evidence``.
+
+A run the report cannot read or use, whatever is wrong in it, is left out and named (a warning line and
+``summary.md``), and the others are reported; a metrics cell that is empty or not finite is a missing value.
+Every file is written through ``marl_sp.run.atomic_path``: a temporary renamed over the old name, so a
+file linked there (a planted hard link) keeps its content.
 """
 
 from __future__ import annotations
@@ -34,8 +39,16 @@ from matplotlib.ticker import FuncFormatter
 
 from marl_sp import evidence
 from marl_sp.envs.tasks import ENDED, REWARD, Metric, known_metrics, make_task
-from marl_sp.run import csv_lines, inside, markdown_text, output_root, write_text
-from marl_sp.runs import Run, assign_labels, find_runs, selfplay_sizes, usable_runs
+from marl_sp.run import csv_lines, inside, markdown_text, save_figure, write_text
+from marl_sp.runs import (
+    Run,
+    assign_labels,
+    each_usable,
+    find_runs,
+    selfplay_sizes,
+    usable_runs,
+    writable_output,
+)
 from marl_sp.selfplay import gates
 
 STEPS_LABEL = "environment steps (all worlds)"
@@ -51,16 +64,39 @@ def _get(cfg: dict[str, Any], dotted: str) -> Any:
     return node
 
 
-def load_runs(sweep_dir: str | Path, include_incomplete: bool = False) -> list[Run]:
+def load_runs(
+    sweep_dir: str | Path, include_incomplete: bool = False, found: list[Run] | None = None
+) -> list[Run]:
     """A sweep's runs (``marl_sp.runs.find_runs``), labelled, ordered: baseline, naive, max_reward, others;
     then role, size, seed. Crashed, incomplete and torn runs are left out, each with a warning line,
-    unless ``include_incomplete`` (crashed ones and runs without a row are always left out)."""
-    runs = usable_runs(find_runs([sweep_dir], max_depth=MAX_DEPTH), include_incomplete)
-    runs = [r for r in runs if len(r.env_steps)]
+    unless ``include_incomplete`` (crashed ones and runs without a row are always left out); so is, marked
+    unreadable, a run that cannot be read or that the report fails on (``use_alone``), whatever is wrong in
+    it. ``found``: the sweep's runs if already found (those left out here are marked among them)."""
+    found = find_runs([sweep_dir], max_depth=MAX_DEPTH) if found is None else found
+    runs = [r for r in usable_runs(found, include_incomplete) if len(r.env_steps)]
+    runs = [r for r, _ in each_usable(runs, use_alone, "the report used its metrics, logs and config")[0]]
     if not runs:
-        raise FileNotFoundError(f"No runs with metrics in {sweep_dir}")
+        raise FileNotFoundError(f"No runs with metrics in {sweep_dir} that can be reported")
     assign_labels(runs)  # labels from what varies among the runs shown
     return runs
+
+
+#: Bootstrap resamples of ``use_alone``, which looks for errors, not intervals.
+TRIAL_REPS = 10
+
+
+def use_alone(run: Run) -> None:
+    """Everything the report computes from one run, on that run alone (its statistics, curves, gate rows,
+    correlations and what it did): an error here is the run's, which ``load_runs`` then leaves out rather
+    than let it stop the report of the others."""
+    alone = [run]
+    summarize(alone, reps=TRIAL_REPS)
+    for metric in metrics_of(alone):
+        aligned(alone, metric)
+    gate_rows(alone)
+    correlation_rows(alone, reps=TRIAL_REPS)
+    run_rows(alone)
+    history_spans(alone)
 
 
 def metrics_of(runs: list[Run]) -> dict[str, Metric]:
@@ -114,7 +150,7 @@ def aligned(runs: list[Run], metric: str) -> tuple[np.ndarray, np.ndarray]:
     """(steps, values[run, step]): each run's smoothed curve (``evidence.smoothed``) on the env steps any
     run has a value at, NaN where a run has none."""
     curves = [curve(r, metric) for r in runs]
-    steps = reduce(np.union1d, [c.steps for c in curves])
+    steps = reduce(np.union1d, [c.steps for c in curves], np.array([]))  # sorted, even for one run
     values = np.full((len(runs), len(steps)), np.nan)
     for i, c in enumerate(curves):
         values[i, np.searchsorted(steps, c.steps)] = evidence.smoothed(c)
@@ -682,7 +718,7 @@ def plot_band(ax: Any, runs: list[Run], metric: str, style: dict[str, Any], labe
     ax.fill_between(steps, mean - std, mean + std, color=style["color"], alpha=0.15, lw=0)
 
 
-def plot_fig2(runs: list[Run], path: Path) -> Path:
+def plot_fig2(runs: list[Run], path: Path, root: Path | None = None) -> Path:
     """Mean ± std over seeds per group against env steps: a panel per metric with a title (the reward, and
     the task's headline statistic, e.g. hits) that the runs have."""
     titled = [m for m in metrics_of(runs).values() if m.title]
@@ -705,11 +741,10 @@ def plot_fig2(runs: list[Run], path: Path) -> Path:
         "±1 sample std (ddof=1); light: every run's per-iteration values",
         fontsize=9,
     )
-    fig.savefig(path, dpi=120)
-    return path
+    return save_figure(fig, path, root)
 
 
-def plot_fig3(runs: list[Run], path: Path, metric: str = REWARD) -> Path:
+def plot_fig3(runs: list[Run], path: Path, metric: str = REWARD, root: Path | None = None) -> Path:
     """One panel per group: each trial thin, their mean thick, ±1 std shaded."""
     shown = metrics_of(runs)[metric]
     groups = {g: [r for r in rs if has_metric(r, metric)] for g, rs in groups_of(runs).items()}
@@ -737,8 +772,7 @@ def plot_fig3(runs: list[Run], path: Path, metric: str = REWARD) -> Path:
         "(light: per iteration)",
         fontsize=11,
     )
-    fig.savefig(path, dpi=120)
-    return path
+    return save_figure(fig, path, root)
 
 
 #: The two rows of menagerie_size.png and of the size section: the final value and the time-averaged one.
@@ -746,7 +780,11 @@ SIZE_STATISTICS = {"final": "final", "auc": "time-averaged (AUC)"}
 
 
 def plot_menagerie_size(
-    runs: list[Run], path: Path, reps: int = evidence.REPS, seed: int = evidence.SEED
+    runs: list[Run],
+    path: Path,
+    reps: int = evidence.REPS,
+    seed: int = evidence.SEED,
+    root: Path | None = None,
 ) -> Path:
     """The IQM over seeds with its 95% CI against menagerie size (log scale), one line per self-play
     scheme, the baseline's as a band: a column per metric with a title in fig2, a row for the final value
@@ -788,11 +826,16 @@ def plot_menagerie_size(
         f"(last {evidence.FINAL:.0%} of the episodes), bottom: the AUC (all of them)",
         fontsize=9,
     )
-    fig.savefig(path, dpi=120)
-    return path
+    return save_figure(fig, path, root)
 
 
-def plot_profiles(runs: list[Run], path: Path, reps: int = evidence.REPS, seed: int = evidence.SEED) -> Path:
+def plot_profiles(
+    runs: list[Run],
+    path: Path,
+    reps: int = evidence.REPS,
+    seed: int = evidence.SEED,
+    root: Path | None = None,
+) -> Path:
     """Performance profiles (Agarwal et al. 2021) of the final values over seeds: per group, the fraction
     of its runs whose final value exceeds tau, against tau, with a 95% stratified-bootstrap band; a panel
     per metric with a title in fig2."""
@@ -824,11 +867,10 @@ def plot_profiles(runs: list[Run], path: Path, reps: int = evidence.REPS, seed: 
         _thousands(ax.xaxis)
         ax.legend(fontsize=8)
     fig.suptitle("Performance profiles over seeds, shaded 95% stratified-bootstrap CI", fontsize=9)
-    fig.savefig(path, dpi=120)
-    return path
+    return save_figure(fig, path, root)
 
 
-def plot_gate(runs: list[Run], rows: list[dict[str, Any]], path: Path) -> Path:
+def plot_gate(runs: list[Run], rows: list[dict[str, Any]], path: Path, root: Path | None = None) -> Path:
     """Gate activity: per run the candidates admitted and rejected and the members evicted (bars), and
     the cumulative rejects against env steps (a line per run, a dot at its first reject)."""
     fig = Figure(figsize=(max(8, 0.6 * len(rows) + 4), 8), layout="constrained")
@@ -868,8 +910,7 @@ def plot_gate(runs: list[Run], rows: list[dict[str, Any]], path: Path) -> Path:
             cumulative.plot(steps[1], 1, marker=st["marker"], color=st["color"], ms=5)
     _style(cumulative, "Cumulative rejects (a marker at each run's first)", "rejects so far (count)")
     cumulative.legend(fontsize=8)
-    fig.savefig(path, dpi=120)
-    return path
+    return save_figure(fig, path, root)
 
 
 # ---------------------------------------------------------------- summary files
@@ -1193,12 +1234,14 @@ def _metric_table(rows: list[dict[str, Any]], shown: Metric) -> list[str]:
     return out
 
 
-def write_csv(rows: list[dict[str, Any]], path: Path, fields: list[str] | None = None) -> Path:
+def write_csv(
+    rows: list[dict[str, Any]], path: Path, fields: list[str] | None = None, root: Path | None = None
+) -> Path:
     """A table (summary.csv, comparisons.csv, gate.csv), NaN and None as empty cells (as metrics.csv
-    writes them); ``fields`` name the columns of an empty one."""
+    writes them); ``fields`` name the columns of an empty one; ``root``: the dir it must stay in."""
     columns = list(rows[0]) if rows else fields or ["label", "metric"]
     table = [["" if _missing(row.get(k)) else row.get(k) for k in columns] for row in rows]
-    write_text(path, csv_lines([columns, *table]))
+    write_text(path, csv_lines([columns, *table]), root)
     return path
 
 
@@ -1254,28 +1297,31 @@ def main(argv: list[str] | None = None) -> list[Path]:
         for key, value in vars(args).items()
         if key.startswith(prefix) and value is not None
     }
-    runs = load_runs(args.sweep_dir, args.include_incomplete)
+    found = find_runs([args.sweep_dir], max_depth=MAX_DEPTH)
+    runs = load_runs(args.sweep_dir, args.include_incomplete, found)
     out = args.out if args.out is not None else args.sweep_dir / "report"
-    root = output_root(out, [args.sweep_dir])  # in the sweep dir: no link planted there is followed out
+    root = writable_output(out, [args.sweep_dir])  # in the sweep dir: no link planted there is followed out
 
     def output(name: str) -> Path:
         return inside(root, out / name)
 
-    inside(root, out).mkdir(parents=True, exist_ok=True)
     reps, seed = args.reps, args.bootstrap_seed
     judged = args.claims_metric or claims_metrics(runs)
     rows = summarize(runs, thresholds, reps, seed)
-    written = [plot_fig2(runs, output("fig2.png")), plot_fig3(runs, output("fig3.png"))]
+    written = [
+        plot_fig2(runs, output("fig2.png"), root=root),
+        plot_fig3(runs, output("fig3.png"), root=root),
+    ]
     if len(selfplay_sizes(runs)) > 1:
-        written.append(plot_menagerie_size(runs, output("menagerie_size.png"), reps, seed))
-    written.append(plot_profiles(runs, output("profiles.png"), reps, seed))
+        written.append(plot_menagerie_size(runs, output("menagerie_size.png"), reps, seed, root))
+    written.append(plot_profiles(runs, output("profiles.png"), reps, seed, root))
     compared = comparisons(runs, judged, reps, seed)
     claims = {metric: paper_claims(runs, metric, reps, seed, args.min_seeds) for metric in judged}
     gate = gate_rows(runs)
     if gate:
-        written.append(plot_gate(runs, gate, output("gate.png")))
+        written.append(plot_gate(runs, gate, output("gate.png"), root))
     used = {r.path for r in runs}
-    left_out = [r for r in find_runs([args.sweep_dir], max_depth=MAX_DEPTH) if r.path not in used]
+    left_out = [r for r in found if r.path not in used]
     correlations = correlation_rows(runs, reps, seed)
     did = run_rows(runs)
     summary = markdown_summary(
@@ -1292,14 +1338,14 @@ def main(argv: list[str] | None = None) -> list[Path]:
         correlations,
         did,
     )
-    write_text(output("summary.md"), summary)
+    write_text(output("summary.md"), summary, root)
     written += [
         output("summary.md"),
-        write_csv(rows, output("summary.csv")),
-        write_csv(compared, output("comparisons.csv"), COMPARISON_FIELDS),
-        write_csv(gate, output("gate.csv"), list(GATE_FIELDS)),
-        write_csv(correlations, output("gate_correlation.csv"), list(CORRELATION_FIELDS)),
-        write_csv(did, output("runs.csv"), ["run"]),
+        write_csv(rows, output("summary.csv"), root=root),
+        write_csv(compared, output("comparisons.csv"), COMPARISON_FIELDS, root),
+        write_csv(gate, output("gate.csv"), list(GATE_FIELDS), root),
+        write_csv(correlations, output("gate_correlation.csv"), list(CORRELATION_FIELDS), root),
+        write_csv(did, output("runs.csv"), ["run"], root),
     ]
     for path in written:
         print(path)

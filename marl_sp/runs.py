@@ -4,7 +4,9 @@ judged (complete, incomplete, crashed, running, unreadable), its stored configur
 
 A run dir may come from someone else: everything here is read through ``marl_sp.run``'s bounded readers,
 and a run with a malformed file is listed as unreadable, with the ``RunDirError`` naming it, beside the
-others.
+others; so is a run that fails to be read in any other way, and one that a tool fails to use
+(``each_usable``): whatever is wrong in one run, the tools go on with the rest. A metrics cell that is
+empty, not a number, or not finite is a missing value (NaN).
 """
 
 from __future__ import annotations
@@ -12,18 +14,22 @@ from __future__ import annotations
 import math
 import os
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 from marl_sp.run import (
     LAST,
     MAX_LOG_BYTES,
+    LinkLeavesRunDir,
     RunDir,
     RunDirError,
     atomic_path,
+    delete,
+    output_root,
     read_candidates,
     read_config,
     read_csv,
@@ -39,7 +45,7 @@ class Run:
 
     path: Path
     config: dict[str, Any]
-    status: str  # complete, incomplete, crashed, running, unreadable (a malformed file: detail says which)
+    status: str  # complete, incomplete, crashed, running, unreadable (not read or used: detail says why)
     detail: str  # what the status means for this run, e.g. "killed at iteration 8 of 30"
     torn: bool  # metrics.csv had torn lines (left out)
     env_steps: np.ndarray
@@ -113,12 +119,47 @@ def find_runs(paths: list[str | os.PathLike], max_depth: int = 3) -> list[Run]:
 
 
 def _read_or_unreadable(path: Path) -> Run:
-    """``read_run``; a run with a malformed file is an unreadable one, the error its detail."""
+    """``read_run``; a run that fails to be read, whatever the error (a malformed file's ``RunDirError``, or
+    anything else a stranger's files may cause), is an unreadable one, the error its detail."""
     try:
         return read_run(path)
-    except RunDirError as err:
-        detail = f"unreadable: {err}"
-        return Run(path, {}, "unreadable", detail, False, np.array([]), {}, warnings=[f"{path}: {detail}"])
+    except Exception as err:
+        run = Run(path, {}, "", "", False, np.array([]), {})
+        mark_unreadable(run, err, "reading its files")
+        return run
+
+
+def why_unreadable(err: Exception, doing: str) -> str:
+    """An error as one line: a ``RunDirError``'s names its file and why; any other's, its type and what was
+    being done (``doing``)."""
+    text = str(err) if isinstance(err, RunDirError) else f"{type(err).__name__}: {err} (while {doing})"
+    return " ".join(text.split())
+
+
+def mark_unreadable(run: Run, err: Exception, doing: str) -> None:
+    """Make ``run`` an unreadable one (left out by ``usable_runs``): ``err`` its detail and a warning."""
+    run.status, run.detail = "unreadable", f"unreadable: {why_unreadable(err, doing)}"
+    run.warnings.append(f"{run.path}: {run.detail}")
+
+
+Used = TypeVar("Used")
+
+
+def each_usable(
+    runs: list[Run], use: Callable[[Run], Used], doing: str
+) -> tuple[list[tuple[Run, Used]], list[tuple[Run, Exception]]]:
+    """``(run, use(run))`` for each run that ``use`` (``doing`` says what it does) does not fail on, and
+    ``(run, error)`` for each other: such a run, whatever the error, is left out (``mark_unreadable``) with
+    a warning line naming it and why, so that one bad run does not stop a tool from using the rest."""
+    used, failed = [], []
+    for run in runs:
+        try:
+            used.append((run, use(run)))
+        except Exception as err:
+            mark_unreadable(run, err, doing)
+            print(f"warning: {run.warnings[-1]}", file=sys.stderr)
+            failed.append((run, err))
+    return used, failed
 
 
 def read_run(path: Path) -> Run:
@@ -136,6 +177,7 @@ def read_run(path: Path) -> Run:
         raise RunDirError(f"{source}: {err}") from None
     events = read_events(run_dir.menagerie_log, path)  # a malformed log leaves the run out
     candidates = read_candidates(run_dir.candidates, path)  # and a malformed table
+    candidates = [{k: _finite_or_nan(v) for k, v in row.items()} for row in candidates]
     done = int(columns["iteration"][-1]) if len(columns.get("iteration", [])) else 0
     planned = status.get("iterations") or _planned(config)
     state = status.get("state")
@@ -180,10 +222,16 @@ def read_run(path: Path) -> Run:
 
 
 def _cell(cell: str) -> float:
+    """A metrics cell as a number; an empty, non-numeric or non-finite one is missing (NaN)."""
     try:
-        return float(cell)
+        return _finite_or_nan(float(cell))
     except ValueError:
         return math.nan
+
+
+def _finite_or_nan(value: Any) -> Any:
+    """A float that is not finite (inf, NaN) is a missing value, NaN; anything else is itself."""
+    return math.nan if isinstance(value, float) and not math.isfinite(value) else value
 
 
 def _planned(config: dict[str, Any]) -> int | None:
@@ -261,3 +309,25 @@ def ship_runs(sweep_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Pat
                     tmp.write_bytes(data)
         written.append(target)
     return written
+
+
+def writable_output(out: str | os.PathLike, sources: list[str | os.PathLike]) -> Path | None:
+    """Make ``out``, the folder report or evaluate writes its files in, and check that one can be written
+    there, before their work (evaluate's games take minutes); the run or sweep dir among ``sources`` it
+    lies in, which no link may lead its files out of (``output_root``), None for the user's own folder.
+    A folder that cannot be made or written there stops the tool with one line naming it."""
+    out = Path(out)
+    root = output_root(out, sources)
+    probe = out / ".write-test"
+    try:  # made and written as its files will be: the one test of writing that holds for root too
+        with atomic_path(probe, root) as tmp:
+            tmp.write_bytes(b"")
+        delete(probe, root)
+    except LinkLeavesRunDir:
+        raise  # its own message
+    except OSError as err:
+        raise SystemExit(
+            f"error: cannot write in the output folder {out} ({err.strerror or err}); choose another "
+            "with --out"
+        ) from None
+    return root
