@@ -4,7 +4,9 @@ module may use (it imports no other module of this project).
 ``build`` is the one way an object is made from a config node: Hydra's ``instantiate``, allowing only the
 ``_target_``s listed in ``TARGETS`` (``check_targets``: a stored config is someone else's data, and nothing
 else it names runs). A key's type is checked against what its target takes (``check_node``,
-``check_value``); a value's range by the built classes themselves (``check_range``).
+``check_value``); a value's range by the built classes themselves (``check_range``). Data read back from a
+run dir (a checkpoint's states) is checked against what this version writes there (``check_mapping``,
+``check_like``, ``check_numbers``).
 """
 
 from __future__ import annotations
@@ -13,8 +15,10 @@ import inspect
 import math
 import types
 import typing
+from collections.abc import Iterable, Mapping
 from typing import Any
 
+import torch
 from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
@@ -202,3 +206,82 @@ def check_range(
     else:
         allowed = "be a finite number"
     raise ValueError(f"{key}={value!r}: must {allowed}" + (f" {note}" if note else ""))
+
+
+def check_bounds(key: str, value: Any, low: float, high: float, low_why: str, high_why: str) -> None:
+    """``value`` a finite number in ``[low, high]``, each bound with its reason: the error names the key,
+    the value, the bound it misses and the other one, e.g. ``env.map_size=1000000: must be <= 400 (the
+    largest map the engine runs; at least 9: the smallest its agents fit on)``."""
+    if isinstance(value, int | float) and not isinstance(value, bool) and value >= low:
+        check_range(key, value, None, high, note=f"({high_why}; at least {low}: {low_why})")
+    check_range(key, value, low, note=f"({low_why}; at most {high}: {high_why})")
+
+
+# ---------------------------------------------------------------- data read back
+
+
+def _sub(key: str, name: Any) -> str:
+    return f"{key}.{name}" if key else str(name)
+
+
+def check_mapping(
+    key: str, value: Any, required: Iterable[Any] = (), optional: Iterable[Any] | None = None
+) -> None:
+    """``value`` a mapping that holds every key of ``required`` and, where ``optional`` is given, no key but
+    those and ``optional``'s; else an error naming the key (``key.name``) and what it holds or may hold."""
+    if not isinstance(value, Mapping):
+        raise ValueError(f"{key or 'it'}: must be a mapping, not {type(value).__name__}")
+    required = list(required)
+    missing = [k for k in required if k not in value]
+    if missing:
+        raise ValueError(f"{_sub(key, missing[0])}: missing (it holds {sorted(map(str, value))})")
+    if optional is not None:
+        allowed = [*required, *optional]
+        unknown = [k for k in value if k not in allowed]
+        if unknown:
+            raise ValueError(f"{_sub(key, unknown[0])}: unknown key; choices: {sorted(map(str, allowed))}")
+
+
+def _tensor(value: torch.Tensor) -> str:
+    return f"a {str(value.dtype).removeprefix('torch.')} tensor of shape {list(value.shape)}"
+
+
+def check_like(key: str, value: Any, like: Any) -> None:
+    """``value`` (data read back, e.g. a checkpoint's) laid out as ``like`` (what this version writes there):
+    a mapping with exactly its keys, a list or tuple of its length, a tensor of its dtype and shape (and
+    finite, a floating-point one), a plain value of its type (any finite number for a float); else an
+    error naming the key (``key.name``, ``key[i]``) and what it must be."""
+    if torch.is_tensor(like):
+        if not torch.is_tensor(value):
+            raise ValueError(f"{key}: must be {_tensor(like)}, not {type(value).__name__}")
+        if value.dtype != like.dtype or value.shape != like.shape:
+            raise ValueError(f"{key}: must be {_tensor(like)}, not {_tensor(value)}")
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{key}: holds non-finite numbers (NaN or infinite)")
+    elif isinstance(like, Mapping):
+        check_mapping(key, value, like, ())
+        for name, part in like.items():
+            check_like(_sub(key, name), value[name], part)
+    elif isinstance(like, list | tuple):
+        if not isinstance(value, list | tuple) or len(value) != len(like):
+            got = f"{len(value)} items" if isinstance(value, list | tuple) else type(value).__name__
+            raise ValueError(f"{key}: must be a list of {len(like)} items, not {got}")
+        for i, (item, part) in enumerate(zip(value, like, strict=True)):
+            check_like(f"{key}[{i}]", item, part)
+    else:
+        check_value(key, value, float if isinstance(like, float) else type(like))
+
+
+def check_numbers(key: str, value: Any) -> None:
+    """``value`` plain numbers (NaN included: a statistic of no episode), in mappings by name and in lists,
+    at any depth; else an error naming the key."""
+    if isinstance(value, Mapping):
+        for name, item in value.items():
+            if not isinstance(name, str):
+                raise ValueError(f"{key}: its key {name!r} is not a string")
+            check_numbers(_sub(key, name), item)
+    elif isinstance(value, list | tuple):
+        for i, item in enumerate(value):
+            check_numbers(f"{key}[{i}]", item)
+    elif isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{key}={value!r}: must be a number")

@@ -1,9 +1,10 @@
-"""Collection: TorchRL's collector over the batched env, in this process or in worker processes."""
+"""Collection: TorchRL's collector over the batched env, in this process or in worker processes; what the env
+gave checked to be finite (``check_env_data``)."""
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -14,6 +15,7 @@ from torchrl.envs import Transform, TransformedEnv
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from marl_sp.building import build
+from marl_sp.ppo import NonFiniteData, all_finite
 
 #: The key a collector worker's worlds carry their index under (``WorldIndex``); absent when one process
 #: steps all the worlds, whose rows of a ``SelfPlayActor``'s frozen mask are then all of them, in order.
@@ -43,6 +45,20 @@ class WorldIndex(Transform):
             shape=observation_spec.shape, dtype=torch.long, device=observation_spec.device
         )
         return observation_spec
+
+
+def check_env_data(batch: TensorDictBase, groups: Iterable[str]) -> None:
+    """Raise ``NonFiniteData`` (source: the env) where a batch holds a group's non-finite rewards or
+    observations, or a non-finite global state. The observations the policy acted on were checked as it
+    collected (``marl_sp.ppo.check_outputs``); these are the ones only the critic and the statistics read
+    (after each step, an episode's last among them). One sum per tensor: a fraction of a percent of a step."""
+    after = batch.get("next")
+    for group in groups:
+        for what, key in (("rewards", "reward"), ("observations", "observation")):
+            if not all_finite([after.get((group, key))]):
+                raise NonFiniteData(group, "env", what)
+    if "state" in after.keys() and not all_finite([after.get("state")]):
+        raise NonFiniteData(None, "env", "global state")
 
 
 def _make_worker_env(env_cfg: dict, *, first_world: int, **kwargs):

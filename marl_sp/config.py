@@ -30,6 +30,7 @@ def check_config(cfg: DictConfig) -> PPOSettings:
     """Before anything is built: the targets of every group; the keys against the schemas (again: Hydra
     adds a key given with ``+`` whatever the schema, and never saw a stored configuration); each part's
     ranges; the checks across keys. Returns the algo settings it builds on the way, for the run to use."""
+    check_given(cfg)
     check_targets(cfg)
     check_schemas(cfg)
     top = {f.name: cfg.get(f.name) for f in fields(RunSettings)}
@@ -43,6 +44,15 @@ def check_config(cfg: DictConfig) -> PPOSettings:
     check_env_config(cfg.env)
     SelfPlaySettings.from_config(cfg.selfplay).check_parts()
     return algo
+
+
+def check_given(cfg: DictConfig) -> None:
+    """Every key has a value: ``???`` (OmegaConf's mandatory value, which a YAML or the command line may
+    set) is an error naming the first such key, before anything reads one."""
+    missing = sorted(OmegaConf.missing_keys(cfg))
+    if missing:
+        more = f" (and {missing[1:]})" if len(missing) > 1 else ""
+        raise ValueError(f"{missing[0]}=???: no value given{more}; set it, e.g. {missing[0]}=<value>")
 
 
 def check_budget(total_env_steps: int, frames_per_batch: int) -> None:

@@ -10,7 +10,9 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -24,7 +26,8 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from marl_sp.building import check_range
+from marl_sp.building import check_bounds, check_like, check_mapping, check_range
+from marl_sp.envs import MAX_WORLDS, WORLDS_WHY
 from marl_sp.models import ModelFactory
 
 #: The two parts of a group's learner, each with its own parameters and loss terms.
@@ -94,6 +97,13 @@ class PPOSettings:
         for key, off in (("value_clip", "no clipping of the value"), ("max_grad_norm", "no clipping")):
             if getattr(self, key) is not None:
                 check_range(f"algo.{key}", getattr(self, key), 0, low_open=True, note=f"(or null: {off})")
+        check_bounds(
+            "algo.num_worlds" if self.num_worlds is not None else "algo.frames_per_batch / rollout_fragment",
+            self.num_envs,
+            1,
+            MAX_WORLDS,
+            *WORLDS_WHY,
+        )
         if self.time_limit not in ("bootstrap", "terminal"):
             raise ValueError(f"algo.time_limit={self.time_limit!r}: must be one of ['bootstrap', 'terminal']")
         if self.loss_critic_type not in ("l2", "l1", "smooth_l1"):
@@ -133,6 +143,44 @@ def current_policy_steps(group: TensorDictBase) -> torch.Tensor:
     if "frozen" in group.keys():
         steps &= ~group.get("frozen")
     return steps
+
+
+class NonFiniteData(FloatingPointError):
+    """Numbers a run takes in, or computes from them, that are not finite (NaN or infinite): a group's
+    observations or rewards from the env, or the logits (a distribution's parameters) the network of its
+    learner or of a snapshot gives. The run stops there, its last checkpoint kept (``marl_sp.train``: one
+    line naming the iteration too, and ``EXIT_NON_FINITE``)."""
+
+    def __init__(self, group: str | None, source: str, what: str) -> None:
+        self.group, self.source, self.what = group, source, what
+        whose = f" of group {group!r}" if group is not None else ""
+        super().__init__(f"non-finite {what}{whose} from the {source}")
+
+
+def all_finite(tensors: Iterable[torch.Tensor]) -> bool:
+    """Whether every number of the floating-point ``tensors`` is finite, from one sum of each: a sum is NaN
+    or infinite where one of its numbers is, and costs a fraction of ``isfinite``'s pass (measured on one
+    CPU thread: 0.08 s against 3.3 s over 150M numbers); only where a sum is not (finite numbers may
+    overflow it) are the numbers themselves looked at."""
+    floats = [t for t in tensors if t.is_floating_point()]
+    if math.isfinite(sum(t.sum().item() for t in floats)):
+        return True
+    return all(bool(torch.isfinite(t).all()) for t in floats)
+
+
+def check_outputs(
+    group: str, source: str, outputs: Mapping[Any, torch.Tensor], inputs: Iterable[torch.Tensor]
+) -> None:
+    """Raise ``NonFiniteData`` unless a group's network gave finite ``outputs`` (its distribution's
+    parameters, by key) before actions are sampled from them: naming the env where the network's ``inputs``
+    (the observations) are not finite, else ``source`` (the learner, or a snapshot) and the outputs that
+    are not. Otherwise torch's sampler fails, naming neither the group nor the cause."""
+    if all_finite(outputs.values()):
+        return
+    if not all_finite(inputs):
+        raise NonFiniteData(group, "env", "observations")
+    bad = [k[-1] if isinstance(k, tuple) else k for k, v in outputs.items() if not all_finite([v])]
+    raise NonFiniteData(group, source, " and ".join(bad))
 
 
 def _is_non_finite_sampling(err: Exception) -> bool:
@@ -289,6 +337,23 @@ def make_policy(env, group: str, model: ModelFactory) -> GroupPolicy:
     )
     # ProbabilisticActor builds its sampling module itself, after the network: name it here, once
     return GroupPolicy(network=network, sampling=actor.module[-1], actor=actor)
+
+
+class CollectingActor(TensorDictModuleBase):
+    """A group's actor as it collects: its policy's network, the check that its logits are finite
+    (``check_outputs``, source the learner), then its sampling. The policy's own modules and parameters,
+    so that it acts as the learner's actor does, which goes without the check where it learns."""
+
+    def __init__(self, group: str, policy: GroupPolicy) -> None:
+        super().__init__()
+        self.group, self.network, self.sampling = group, policy.network, policy.sampling
+        self.in_keys, self.out_keys = list(policy.actor.in_keys), list(policy.actor.out_keys)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        td = self.network(td)
+        outputs = {k: td.get(k) for k in self.network.out_keys}
+        check_outputs(self.group, "learner", outputs, [td.get(k) for k in self.network.in_keys])
+        return self.sampling(td)
 
 
 def make_actor(env, group: str, model: ModelFactory) -> ProbabilisticActor:
@@ -578,6 +643,35 @@ class GroupLearner:
         self.critic.load_state_dict(state["critic"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.loss.kl_coeff.copy_(state["kl_coeff"])
+
+    def check_state(self, state: Any, key: str) -> None:
+        """A saved ``state_dict()`` before it is loaded: the actor's and critic's parameters and the KL
+        coefficient of this learner's dtypes and shapes, finite (``check_like``); Adam's parameter groups
+        over this learner's parameters, and its moments of their shapes; else a ValueError naming the key."""
+        fresh = self.state_dict()
+        check_mapping(key, state, fresh, ())
+        for part in ("actor", "critic", "kl_coeff"):
+            check_like(f"{key}.{part}", state[part], fresh[part])
+        optimizer = f"{key}.optimizer"
+        check_mapping(optimizer, state["optimizer"], ("state", "param_groups"), ())
+        groups, fresh_groups = state["optimizer"]["param_groups"], fresh["optimizer"]["param_groups"]
+        if not isinstance(groups, list) or len(groups) != len(fresh_groups):
+            raise ValueError(
+                f"{optimizer}.param_groups: must be a list of {len(fresh_groups)} parameter groups"
+            )
+        for i, (group, like) in enumerate(zip(groups, fresh_groups, strict=True)):
+            check_mapping(f"{optimizer}.param_groups[{i}]", group, ("params",))
+            if group["params"] != like["params"]:
+                raise ValueError(f"{optimizer}.param_groups[{i}].params: must be {like['params']}")
+            for name, value in group.items():  # its hyperparameters (an earlier torch's may lack some)
+                if name in like and name != "params":
+                    check_like(f"{optimizer}.param_groups[{i}].{name}", value, like[name])
+        moments = state["optimizer"]["state"]
+        check_mapping(f"{optimizer}.state", moments, (), range(len(self.parameters)))
+        for index, entry in moments.items():  # a parameter not yet stepped has none
+            param = self.parameters[index].detach().cpu()
+            like = {"step": torch.zeros(()), "exp_avg": param, "exp_avg_sq": param}
+            check_like(f"{optimizer}.state.{index}", entry, like)
 
     def load_part_state(self, state: dict, parts: tuple[str, ...]) -> None:
         """From a ``state_dict()``, only what ``descend(parts=parts)`` changes: those parts' parameters and

@@ -3,6 +3,10 @@
 A resumed run keeps what it is (its env, algorithm, model and self-play) and may change only how long and
 how it runs (``RESUMABLE``). Running the same command again into a run dir continues that run; a command
 with other settings is refused, naming each key that differs.
+
+A checkpoint is data from wherever the run dir came from: ``check_checkpoint`` holds its own values to
+their types before anything reads them (the learners' and self-play's states are held to the built run's,
+``marl_sp.train.Training.restore``), each failure a ``CheckpointError`` naming the file and the key.
 """
 
 from __future__ import annotations
@@ -11,6 +15,8 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from marl_sp.building import check_mapping, check_numbers, check_range, check_value
+from marl_sp.run import CheckpointError
 from marl_sp.schemas import RunSettings
 from marl_sp.selfplay.roles import upgrade_role_config
 from marl_sp.stored import check_stored
@@ -25,6 +31,50 @@ RESUMABLE = (
     "logger",
     "collector",
 )
+
+
+#: The counters of a checkpoint and their types (a checkpoint of an earlier version may lack some).
+COUNTERS = {"iteration": int, "env_steps": int, "agent_steps": int, "extra_env_steps": int, "wall_s": float}
+#: The keys of the random generators' state a checkpoint holds: ``GlobalRNGState``'s, or those checkpoints of
+#: earlier versions of this project have (``marl_sp.train.restore_rng`` reads both).
+RNG_LAYOUTS = (("python", "numpy", "torch_cpu"), ("python_version", "python", "numpy", "torch"))
+
+
+def check_checkpoint(saved: dict, path: Any) -> None:
+    """A checkpoint's own values (``load_checkpoint`` found its keys), before a run resumes from it: the
+    iteration and counters, whole numbers >= 0 (the wall time a number), the learners and self-play states
+    mappings by group, the recent episodes records of numbers, the random generators' state of a known
+    layout, the wandb id and the iterations resumed at; a ``CheckpointError`` names ``path`` and the key."""
+    try:
+        check_value("iteration", saved["iteration"], int)
+        check_range("iteration", saved["iteration"], 0)
+        counters = saved["counters"]
+        check_mapping("counters", counters, (), COUNTERS)
+        for key, kind in COUNTERS.items():
+            if key in counters:
+                check_value(f"counters.{key}", counters[key], kind)
+                check_range(f"counters.{key}", counters[key], 0)
+        if counters.get("iteration", saved["iteration"]) != saved["iteration"]:
+            raise ValueError(
+                f"counters.iteration={counters['iteration']}: must be iteration={saved['iteration']}"
+            )
+        for key in ("learners", "selfplay"):
+            check_mapping(key, saved.get(key))
+            for group, state in saved[key].items():
+                check_mapping(f"{key}.{group}", state)
+        check_value("recent_episodes", saved.get("recent_episodes"), list)
+        for i, record in enumerate(saved["recent_episodes"]):
+            check_mapping(f"recent_episodes[{i}]", record)
+            check_numbers(f"recent_episodes[{i}]", record)
+        rng = saved.get("rng")
+        check_mapping("rng", rng)
+        if not any(all(k in rng for k in layout) for layout in RNG_LAYOUTS):
+            held, layout = sorted(map(str, rng)), list(RNG_LAYOUTS[0])
+            raise ValueError(f"rng: holds {held}, not the random generators' state ({layout})")
+        check_value("wandb_id", saved.get("wandb_id"), str | None)
+        check_value("resumed_at", saved.get("resumed_at", []), list[int])
+    except ValueError as err:
+        raise CheckpointError(f"{path}: {err}") from None
 
 
 #: What the trainer writes into a run's config (``record_derived``): derived from other keys, no setting.

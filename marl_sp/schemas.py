@@ -29,13 +29,13 @@ import torch
 from hydra import compose as hydra_compose
 from hydra import initialize_config_dir
 from hydra.core.config_store import ConfigStore
-from hydra.errors import ConfigCompositionException, MissingConfigException
+from hydra.errors import ConfigCompositionException, MissingConfigException, OverrideParseException
 from hydra.utils import get_object
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException, ValidationError
 
 from marl_sp import CONF_DIR
-from marl_sp.building import TARGETS, _describe, check_range, check_value
+from marl_sp.building import TARGETS, _describe, check_bounds, check_range, check_value
 from marl_sp.selfplay.selfplay import SelfPlaySettings
 
 #: The classes config groups choose by ``_target_`` (``algo``, ``model``, ``selfplay/gate``, ``/sampler``,
@@ -53,6 +53,9 @@ SUFFIX = "_schema"
 
 
 DEVICE_TYPES = ("cpu", "cuda")
+#: The most torch threads a run may ask for: torch's OpenMP runtime segfaults at 100,000 (torch 2.13), and
+#: no machine has more cores than this.
+MAX_THREADS = 1024
 
 
 @dataclasses.dataclass
@@ -79,7 +82,14 @@ class RunSettings:
         _at_least("checkpoint_every", self.checkpoint_every, 1)
         _at_least("metrics_smoothing_episodes", self.metrics_smoothing_episodes, 1)
         if self.torch_threads is not None:
-            _at_least("torch_threads", self.torch_threads, 1, "(or null: torch's default)")
+            check_bounds(
+                "torch_threads",
+                self.torch_threads,
+                1,
+                MAX_THREADS,
+                "one at least, or null: torch's default",
+                "torch's OpenMP runtime fails far above",
+            )
         try:
             device = torch.device(self.device)
         except RuntimeError:
@@ -273,3 +283,9 @@ def compose(config_name: str, overrides: list[str]) -> DictConfig:
             return hydra_compose(config_name=config_name, overrides=list(overrides))
         except ConfigCompositionException as err:
             raise ValueError(composition_error(err)) from err
+        except OverrideParseException as err:  # its message spans lines, the override as typed among them
+            why = str(err.message).split(":", 1)[0]
+            raise ValueError(
+                f"{err.override!r}: Hydra's override grammar cannot read it ({why}); quote a value with "
+                "spaces, newlines or other special characters: key='the value'"
+            ) from err

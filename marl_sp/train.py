@@ -9,9 +9,19 @@ the episodes that ended in the iteration alone in ``<statistic>_iter`` columns.
 Metrics go to ``metrics.csv`` (and wandb), checkpoints to ``checkpoints/last.pt`` in the run dir.
 In a sweep (``-m``) a job stopped by a signal returns like a finished one; the sweep's parent
 (``marl_sp.sweep``) says what became of each job and sets the exit status.
+
+What a run takes in is checked as it comes: a non-finite observation, reward or logit stops the run
+(``NonFiniteData``: one line naming the group, the source and the iteration, ``EXIT_NON_FINITE``), its last
+checkpoint kept; a checkpoint resumed from is data, each value held to its type and shape before use.
 """
 
+# ruff: noqa: E402 (the stop handlers go in before the imports, which take seconds)
 from __future__ import annotations
+
+from marl_sp.signals import SignalStop, stop_on_signals, stopping_on_signals
+
+if __name__ == "__main__":  # python -m marl_sp.train: a signal during the imports below stops it cleanly too
+    stop_on_signals()
 
 import math
 import os
@@ -19,6 +29,8 @@ import signal
 import sys
 import time
 from collections import deque
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -32,16 +44,24 @@ from torchrl.checkpoint import GlobalRNGState, StopOnSignal
 from tqdm import tqdm
 
 from marl_sp import CONF_DIR, sweep
-from marl_sp.building import build
-from marl_sp.collect import BatchCollector
-from marl_sp.config import check_config, check_selfplay_groups, resolve_train_groups
+from marl_sp.building import build, check_mapping
+from marl_sp.collect import BatchCollector, check_env_data
+from marl_sp.config import check_config, check_given, check_selfplay_groups, resolve_train_groups
 from marl_sp.envs.stats import EpisodeStats, mean_records
 from marl_sp.envs.tasks import ENDED, EPISODES, Task, make_task
 from marl_sp.loggers import CSVLogger
 from marl_sp.models import ModelFactory
 from marl_sp.ppo import GroupLearner, PPOSettings, as_fragments
-from marl_sp.resume import resumed_config
-from marl_sp.run import EXIT_STOPPED, LockLost, RunDir, write_text
+from marl_sp.resume import check_checkpoint, resumed_config
+from marl_sp.run import (
+    EXIT_STOPPED,
+    CheckpointError,
+    LinkLeavesRunDir,
+    LockLost,
+    RunDir,
+    RunDirError,
+    write_text,
+)
 from marl_sp.schemas import compose, register
 from marl_sp.selfplay.selfplay import (
     SelfPlayContext,
@@ -53,8 +73,12 @@ from marl_sp.selfplay.selfplay import (
 )
 from marl_sp.updates import parallel_by_default, update_groups
 
-#: The exit code of a run whose settings were refused (a ``ValueError`` naming the key): 2, a usage error.
+#: The exit code of a run whose settings or run dir were refused (a ``ValueError`` naming the key, a
+#: ``RunDirError`` naming the file): 2, a usage error.
 EXIT_REJECTED = 2
+#: The exit code of a run stopped by non-finite numbers (``NonFiniteData``, or an update's): 65,
+#: ``EX_DATAERR``; its last checkpoint stays.
+EXIT_NON_FINITE = 65
 
 register()  # the schemas conf/'s defaults lists name, before Hydra composes
 
@@ -69,6 +93,26 @@ class RunStopped(Exception):
 
 class BudgetMet(ValueError):
     """A resumed run that has nothing left to do."""
+
+
+class RunDirRefused(ValueError):
+    """A run dir this process cannot start in (no checkpoint to resume, not writable, a part of it a link
+    out of it): the message names it and why."""
+
+
+@contextmanager
+def starting_in(run: RunDir) -> Iterator[None]:
+    """Start-up's OS errors in ``run`` (a read-only run dir) as one refusal naming it: the run has not
+    begun, and nothing of it is lost. A link planted there (``LinkLeavesRunDir``) is refused as it is."""
+    try:
+        yield
+    except LinkLeavesRunDir:
+        raise
+    except OSError as err:
+        raise RunDirRefused(
+            f"run dir {run.path}: {err}; choose a run dir this user can write (hydra.run.dir=...), or resume "
+            "a copy of it there"
+        ) from err
 
 
 class StopRequest(StopOnSignal):
@@ -93,6 +137,7 @@ def train(
     *,
     stop_file: Path | None = None,
     hydra_files: dict[str, str] | None = None,
+    within: Path | None = None,
 ) -> dict:
     """Train per ``cfg`` in ``run_dir``; the last metrics row.
 
@@ -103,23 +148,28 @@ def train(
     for the same run, else an error names the keys that differ. The run dir is locked for the whole run,
     and nothing is written there before the lock is held and the run accepted: ``hydra_files`` (Hydra's
     record of the command, name: text) go to ``.hydra/`` then. SIGTERM or SIGINT, or ``stop_file``
-    appearing, stop the run after the iteration under way, with a checkpoint (``RunStopped``).
+    appearing, stop the run after the iteration under way, with a checkpoint (``RunStopped``). ``within``:
+    the folder ``run_dir`` must lie in with no link on the way (a sweep job's: its sweep dir).
     """
-    run = RunDir(run_dir)
-    with run.writing():
-        saved = run.load_checkpoint() if run.checkpoint.exists() else None
-        if saved is not None:
-            cfg = resumed_config(saved["config"], cfg, resume_overrides, run.checkpoint, run.path)
-        algo = check_config(cfg)
-        iterations = math.ceil(cfg.total_env_steps / algo.frames_per_batch)
-        if saved is not None and saved["iteration"] >= iterations:
-            raise BudgetMet(
-                f"total_env_steps={cfg.total_env_steps}: the run in {run.path} has already done it "
-                f"({saved['counters']['env_steps']} env steps, iteration {saved['iteration']} of "
-                f"{iterations}); to train on, resume with a larger total_env_steps"
-            )
-        for name, text in (hydra_files or {}).items():
-            write_text(run.path / ".hydra" / name, text)
+    run = RunDir(run_dir, within=within)
+    with ExitStack() as held:
+        with starting_in(run):
+            held.enter_context(run.writing())
+            saved = run.load_checkpoint() if run.checkpoint.exists() else None
+            if saved is not None:
+                check_checkpoint(saved, run.checkpoint)
+                cfg = resumed_config(saved["config"], cfg, resume_overrides, run.checkpoint, run.path)
+            algo = check_config(cfg)
+            iterations = math.ceil(cfg.total_env_steps / algo.frames_per_batch)
+            if saved is not None and saved["iteration"] >= iterations:
+                env_steps = saved["counters"].get("env_steps", saved["iteration"] * algo.frames_per_batch)
+                raise BudgetMet(
+                    f"total_env_steps={cfg.total_env_steps}: the run in {run.path} has already done it "
+                    f"({env_steps} env steps, iteration {saved['iteration']} of {iterations}); to train on, "
+                    "resume with a larger total_env_steps"
+                )
+            for name, text in (hydra_files or {}).items():
+                write_text(run.path / ".hydra" / name, text, run.path)
         return _train(cfg, run, saved, algo, iterations, stop_file)
 
 
@@ -133,15 +183,17 @@ def _train(
 ) -> dict:
     """Algorithm 1: build and restore, then per iteration collect, record (the gate sees the policy that
     collected), update, draw the next past policy, log, checkpoint."""
-    loop = Training(cfg, run, algo, iterations, saved)
+    with starting_in(run):
+        loop = Training(cfg, run, algo, iterations, saved)
     row: dict = {}
-    batches = iter(loop.collector)
-    loop.status("running")
     try:
         with StopRequest(stop_signals(), stop_file) as stop:
+            batches = iter(loop.collector)
+            loop.status("running")
             while loop.iteration < iterations:
                 t0 = time.perf_counter()
-                batch = next(batches)
+                batch = next(batches)  # each group's actor checks its logits as it collects
+                check_env_data(batch, loop.learners)
                 t1 = time.perf_counter()
                 run.check_lock()  # before this iteration's first write (the menagerie's)
                 ended, played = loop.record(batch)
@@ -159,12 +211,16 @@ def _train(
         loop.status("complete")
     except LockLost:  # another writer may be in: run.json is no longer this process's to write
         raise
-    except (RunStopped, KeyboardInterrupt):  # KeyboardInterrupt: a second signal, mid-iteration
-        if not isinstance(sys.exc_info()[1], RunStopped):
-            loop.status("stopped", signal="a second signal, mid-iteration")
+    except RunStopped:
+        raise
+    except KeyboardInterrupt:  # a second signal, mid-iteration
+        loop.status("stopped", signal="a second signal, mid-iteration")
+        raise
+    except SignalStop as stop:  # a signal before the loop took the signals over, or after
+        loop.status("stopped", signal=stop.signal_name)
         raise
     except BaseException as err:
-        loop.status("crashed", error=f"{type(err).__name__}: {err}")
+        loop.crashed(err)
         raise
     finally:
         loop.close()
@@ -233,16 +289,20 @@ class Training:
         self.resumed_at = [*saved.get("resumed_at", []), saved["iteration"]] if saved else []
         self.config = OmegaConf.to_container(cfg, resolve=True)  # what ran, derived values included
         self.loggers = [CSVLogger(run.metrics, run.path)] + _extra_loggers(cfg, self.config, run.path, saved)
-        self.collector = BatchCollector(
-            env,
-            cfg.env,
-            policy,
-            frames_per_batch=self.worlds * self.steps_per_world,
-            num_envs=self.worlds,
-            num_workers=cfg.collector.num_workers,
-            env_seed=env_seed,
-            device=cfg.device,
-        )
+        try:
+            self.collector = BatchCollector(
+                env,
+                cfg.env,
+                policy,
+                frames_per_batch=self.worlds * self.steps_per_world,
+                num_envs=self.worlds,
+                num_workers=cfg.collector.num_workers,
+                env_seed=env_seed,
+                device=cfg.device,
+            )
+        except FloatingPointError as err:  # its first pass of the policy (for its outputs' layout) met them
+            self.crashed(err)
+            raise
         # one minibatch-order generator per group, so that the groups' updates can run side by side
         self.generators = {
             g: torch.Generator().manual_seed(cfg.seed + start + 1_000_003 * i)
@@ -265,13 +325,29 @@ class Training:
             self.run.truncate_logs(None)
             self.selfplay.start(iteration=0)
             return
-        for group, state in saved["learners"].items():
-            self.learners[group].load_state_dict(state)
-        self.counters.update(saved["counters"])
-        self.recent.extend(saved["recent_episodes"])
-        restore_rng(saved["rng"])
+        try:
+            self.check_saved(saved)
+            for group, state in saved["learners"].items():
+                self.learners[group].load_state_dict(state)
+            self.counters.update(saved["counters"])
+            self.recent.extend(saved["recent_episodes"])
+            restore_rng(saved["rng"])
+        except ValueError as err:
+            raise CheckpointError(f"{self.run.checkpoint}: {err}") from None
         self.run.truncate_logs(self.iteration)
         self.selfplay.load_state_dict(saved["selfplay"])
+
+    def check_saved(self, saved: dict) -> None:
+        """A checkpoint's states against this run's parts (its own values are ``check_checkpoint``'s): a
+        learner for every group and for no other, each of its learner's layout (``GroupLearner.check_state``),
+        and a self-play state for every self-playing group (``SelfPlay.check_state``); a ValueError names
+        the key."""
+        check_mapping("learners", saved["learners"], self.learners, ())
+        for group, learner in self.learners.items():
+            learner.check_state(saved["learners"][group], f"learners.{group}")
+        check_mapping("selfplay", saved["selfplay"], self.selfplay)
+        for group, selfplay in self.selfplay.items():
+            selfplay.check_state(saved["selfplay"][group], f"selfplay.{group}")
 
     def record(self, batch: TensorDictBase) -> tuple[list[dict], dict[str, float]]:
         """The episodes that ended in ``batch``; self-play's metrics, its gate having seen the policy that
@@ -357,6 +433,13 @@ class Training:
             **fields,
         )
 
+    def crashed(self, err: BaseException) -> None:
+        """``err`` in run.json (crashed); non-finite numbers (``FloatingPointError``) with the iteration
+        they stopped named first in their message."""
+        if isinstance(err, FloatingPointError):
+            err.args = (f"iteration {self.iteration + 1}: {err}", *err.args[1:])
+        self.status("crashed", error=f"{type(err).__name__}: {err}")
+
     def close(self) -> None:
         self.bar.close()
         self.collector.shutdown()
@@ -387,15 +470,18 @@ def iteration_means(ended: list[dict], smoothed: dict) -> dict[str, float]:
 
 def restore_rng(state: dict) -> None:
     """Python, NumPy and torch RNGs as a checkpoint saved them (``GlobalRNGState``'s layout, or the one
-    checkpoints of earlier versions of this project have)."""
-    if "python_version" in state:
-        python, numpy = state["python"], state["numpy"]
-        state = {
-            "python": (state["python_version"], tuple(python[:-1]), python[-1]),
-            "numpy": (numpy["kind"], numpy["keys"], numpy["pos"], *numpy["gauss"]),
-            "torch_cpu": state["torch"],
-        }
-    GlobalRNGState().load_state_dict(state)
+    checkpoints of earlier versions of this project have); a state they do not take is a ValueError."""
+    try:
+        if "python_version" in state:
+            python, numpy = state["python"], state["numpy"]
+            state = {
+                "python": (state["python_version"], tuple(python[:-1]), python[-1]),
+                "numpy": (numpy["kind"], numpy["keys"], numpy["pos"], *numpy["gauss"]),
+                "torch_cpu": state["torch"],
+            }
+        GlobalRNGState().load_state_dict(state)
+    except (TypeError, ValueError, KeyError, IndexError, RuntimeError, AttributeError) as err:
+        raise ValueError(f"rng: not the random generators' state ({type(err).__name__}: {err})") from None
 
 
 def stop_signals() -> tuple[int, ...]:
@@ -435,29 +521,39 @@ def progress_fields(row: dict, task: Task) -> dict:
     return shown
 
 
-def reject(err: ValueError, in_sweep: bool | None = None) -> None:
-    """A refused setting: its one line and ``EXIT_REJECTED``, not a traceback. With ``HYDRA_FULL_ERROR=1``,
-    and in a sweep (whose other jobs go on; Hydra reports the failed one at the end), raised as it is."""
+def reject(err: Exception, in_sweep: bool | None = None, code: int = EXIT_REJECTED) -> None:
+    """A refused setting or run dir: its one line and ``code`` (``EXIT_REJECTED``; ``EXIT_NON_FINITE`` for a
+    run stopped by non-finite numbers), not a traceback. With ``HYDRA_FULL_ERROR=1``, and in a sweep (whose
+    other jobs go on; Hydra reports the failed one at the end), raised as it is."""
     if in_sweep is None:
         in_sweep = HydraConfig.get().mode == RunMode.MULTIRUN
     if os.environ.get("HYDRA_FULL_ERROR") == "1" or in_sweep:
         raise err
     print(f"error: {err}", file=sys.stderr)
-    sys.exit(EXIT_REJECTED)
+    sys.exit(code)
 
 
 def main() -> None:
     """The command line: Hydra's app (``run_app``). A single run's overrides are composed first, so that a
-    setting Hydra refuses as it composes (a wrong type, an unknown key or choice) is one line and
-    ``EXIT_REJECTED`` too; with ``HYDRA_FULL_ERROR=1``, or any flag (``-m``, ``--help``, ``--cfg`` ...),
-    Hydra composes and reports alone."""
-    overrides = sys.argv[1:]
-    if os.environ.get("HYDRA_FULL_ERROR") != "1" and not any(a.startswith("-") for a in overrides):
+    setting Hydra refuses as it composes (a wrong type, an unknown key or choice, an override it cannot
+    parse, a ``???`` left) is one line and ``EXIT_REJECTED`` too; with ``HYDRA_FULL_ERROR=1``, or any flag
+    (``-m``, ``--help``, ``--cfg`` ...), Hydra composes and reports alone. SIGTERM and SIGINT stop it cleanly
+    at any time, with ``EXIT_STOPPED`` (``marl_sp.signals``: at once before and after the training loop, at
+    its iteration boundary while it runs; a second signal mid-iteration, at once)."""
+    with stopping_on_signals():
         try:
-            compose("config", overrides)
-        except ValueError as err:
-            reject(err, in_sweep=False)
-    run_app()
+            overrides = sys.argv[1:]
+            if os.environ.get("HYDRA_FULL_ERROR") != "1" and not any(a.startswith("-") for a in overrides):
+                try:
+                    check_given(compose("config", overrides))
+                except ValueError as err:
+                    reject(err, in_sweep=False)
+            run_app()
+        except KeyboardInterrupt as err:  # a second signal while an iteration ran (StopOnSignal's)
+            why = str(err).rstrip(".;") or "interrupted"
+            lost = "the iteration under way is lost, the last checkpoint stays"
+            print(f"\nstopped at once: {why}; {lost}", file=sys.stderr)
+            sys.exit(EXIT_STOPPED)
 
 
 @hydra.main(version_base=None, config_path=CONF_DIR, config_name="config")
@@ -477,7 +573,7 @@ def run_app(cfg: DictConfig) -> None:
     hydra_files = None
     if cfg.resume:
         if not run.checkpoint.exists():
-            raise FileNotFoundError(f"resume={cfg.resume!r}: no checkpoint at {run.checkpoint}")
+            reject(RunDirRefused(f"resume={cfg.resume!r}: no checkpoint at {run.checkpoint} to resume"))
         overrides = [o for o in hydra_cfg.overrides.task if not o.startswith(("resume=", "hydra.", "hydra/"))]
     else:
         hydra_files = {
@@ -487,7 +583,9 @@ def run_app(cfg: DictConfig) -> None:
         }
     handlers = {s: signal.getsignal(s) for s in stop_signals()}
     try:
-        row = train(cfg, run_dir, resume_overrides=overrides, stop_file=stop_file, hydra_files=hydra_files)
+        # a job's run dir is a folder of its sweep dir: a link planted there leads nothing out
+        within = Path(hydra_cfg.sweep.dir) if in_sweep and not cfg.resume else None
+        row = train(cfg, run_dir, overrides, stop_file=stop_file, hydra_files=hydra_files, within=within)
     except BudgetMet as met:
         if cfg.resume:  # asked to train on: say why there is nothing to do
             reject(met)
@@ -496,6 +594,10 @@ def run_app(cfg: DictConfig) -> None:
         return
     except ValueError as err:  # this project's word for a bad setting, naming the key and what is allowed
         reject(err)
+    except (RunDirError, LinkLeavesRunDir) as err:  # a file of the run dir not what it should be, named
+        reject(err)
+    except FloatingPointError as err:  # non-finite numbers, named; the run stopped, its checkpoint kept
+        reject(err, code=EXIT_NON_FINITE)
     except RunStopped as stopped:
         print(f"\n{stopped}\nresume: python -m marl_sp.train resume={run_dir}", file=sys.stderr)
         handler = handlers.get(getattr(signal, stopped.signal_name, None))

@@ -12,7 +12,7 @@ from typing import Any
 import torch
 from torchrl.envs import EnvBase
 
-from marl_sp.building import check_node, check_range, check_value
+from marl_sp.building import check_bounds, check_node, check_range, check_value
 from marl_sp.envs.magent import MAGENT_ENVS, MAgentEnv, check_magent_config
 from marl_sp.envs.pettingzoo import (
     PETTINGZOO_ENVS,
@@ -23,9 +23,16 @@ from marl_sp.envs.pettingzoo import (
 )
 
 BACKENDS = ("magent", "pettingzoo")
+#: The most worlds one env steps together: far above any preset's (8 to 32), below where their engines and
+#: buffers (one MAgent2 engine per world) would exhaust a machine's memory before the first batch.
+MAX_WORLDS = 1024
+#: Why a count of worlds is bounded so, below and above (``check_bounds``'s reasons).
+WORLDS_WHY = ("a world at least", "the most worlds one env steps together")
 
 __all__ = [
     "BACKENDS",
+    "MAX_WORLDS",
+    "WORLDS_WHY",
     "MAGENT_ENVS",
     "PETTINGZOO_ENVS",
     "MAgentEnv",
@@ -92,8 +99,8 @@ def make_env(
         env_kwargs: passed to the env (``map_size``, ``max_cycles``, ``tag_penalty``, ``return_state`` ...).
     """
     check_env_name(name, backend)
-    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-        raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+    check_value("env.num_envs", num_envs, int)
+    check_bounds("env.num_envs", num_envs, 1, MAX_WORLDS, *WORLDS_WHY)
     if backend == "magent":
         return MAgentEnv(name, num_envs=num_envs, seed=seed, device=device, stagger=stagger, **env_kwargs)
     if stagger:

@@ -29,7 +29,7 @@ from torchrl._utils import seed_generator
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from marl_sp.building import check_range, check_value
+from marl_sp.building import check_bounds, check_value
 
 #: Every MAgent2 environment, by the name users give it, with its PettingZoo module.
 MAGENT_ENVS: dict[str, str] = {
@@ -50,6 +50,11 @@ MIN_MAP_SIZE: dict[str, int] = {
     "combined_arms": 16,
     "tiger_deer": 10,
 }
+
+#: The largest ``map_size`` of every env (measured on MAgent2 0.3): at 513 tiger_deer's and at 515
+#: adversarial_pursuit's first reset corrupts the engine's heap, and 1,000,000 overflows its map's size
+#: (each aborts the process); 400 ran every env (there adversarial_pursuit has 6,000 agents a world).
+MAX_MAP_SIZE = 400
 
 #: MAgent2 envs in which no agent ever dies, so no ``mask`` is needed.
 IMMORTAL_ENVS = frozenset({"adversarial_pursuit"})
@@ -89,7 +94,7 @@ def magent_defaults(name: str) -> dict[str, Any]:
 
 def check_magent_config(env: Mapping[str, Any]) -> None:
     """A MAgent2 env's keywords on the native backend: each of the type of its default, and ``map_size`` at
-    least the smallest map the env's agents fit on."""
+    least the smallest map the env's agents fit on and at most ``MAX_MAP_SIZE``."""
     name = env["name"]
     defaults = magent_defaults(name)
     for key, value in env.items():
@@ -98,8 +103,13 @@ def check_magent_config(env: Mapping[str, Any]) -> None:
             check_value(f"env.{key}", value, type(default))
     if env.get("map_size") is not None and name in MIN_MAP_SIZE:
         smallest = MIN_MAP_SIZE[name]
-        check_range(
-            "env.map_size", env["map_size"], smallest, note=f"(the smallest map {name}'s agents fit on)"
+        check_bounds(
+            "env.map_size",
+            env["map_size"],
+            smallest,
+            MAX_MAP_SIZE,
+            f"the smallest map {name}'s agents fit on",
+            "the largest map the engine runs",
         )
 
 

@@ -17,7 +17,7 @@ import torch
 from torchrl.envs import EnvBase, SerialEnv
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
-from marl_sp.building import check_node, check_range
+from marl_sp.building import check_bounds, check_node
 from marl_sp.envs.magent import IMMORTAL_ENVS, MAGENT_ENVS, make_magent_parallel_env
 
 #: Non-MAgent PettingZoo envs known by a short name: package and module stem (module paths work too).
@@ -61,6 +61,10 @@ MIN_COUNTS: dict[str, dict[str, int]] = {
     "simple_adversary": {"N": 1},
     "simple_spread": {"N": 1},
 }
+#: The largest count each of those keywords may give: an MPE world's step and observations grow with the
+#: square of its entities (every agent observes every other), and 300 agents took 18 s for a reset and one
+#: step (mpe2 1.2); far above any MPE study's few.
+MAX_COUNT = 100
 
 
 def resolve_module(name: str) -> str:
@@ -120,7 +124,7 @@ def check_pettingzoo_name(name: str) -> None:
 def check_pettingzoo_config(env: Mapping[str, Any], known: list[Callable]) -> None:
     """A PettingZoo env's keywords that are not MAgent2's: no ``map_size``; for a short-named env, only
     its env class's keywords (and those of ``known``, its callers), of their defaults' types, and counts
-    of agents no smaller than ``MIN_COUNTS``."""
+    of agents within ``MIN_COUNTS`` and ``MAX_COUNT``."""
     name = env["name"]
     if env.get("map_size") is not None:
         raise ValueError(
@@ -133,7 +137,14 @@ def check_pettingzoo_config(env: Mapping[str, Any], known: list[Callable]) -> No
     check_node(env, pettingzoo_env_class(name), "env.", known=[*known, make_pettingzoo_env])
     for key, low in MIN_COUNTS.get(name, {}).items():
         if env.get(key) is not None:
-            check_range(f"env.{key}", env[key], low)
+            check_bounds(
+                f"env.{key}",
+                env[key],
+                low,
+                MAX_COUNT,
+                "the fewest the env takes",
+                "an MPE world's step grows with the square of its agents",
+            )
 
 
 class PettingZooBatch(SerialEnv):

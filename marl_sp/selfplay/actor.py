@@ -10,7 +10,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from marl_sp.collect import WORLD_KEY
-from marl_sp.ppo import GroupPolicy
+from marl_sp.ppo import GroupPolicy, check_outputs
 from marl_sp.selfplay.menagerie import Snapshot
 
 
@@ -30,8 +30,9 @@ class SelfPlayActor(TensorDictModuleBase):
 
     Each network runs only on its own agents (one actor's worth of compute); their distribution parameters
     (logits, or a Gaussian's loc and scale) go through the current policy's own TorchRL sampling module, so
-    exploration settings apply as usual. The ``(group, "frozen")`` flag goes into the batch so the learner
-    can leave the snapshot's transitions out.
+    exploration settings apply as usual, once each network's are checked to be finite (``check_outputs``:
+    the learner's, the snapshot's). The ``(group, "frozen")`` flag goes into the batch so the learner can
+    leave the snapshot's transitions out.
 
     The frozen mask (``[num_envs, n_agents]``, every world of a batch) is a buffer, like the snapshot's
     parameters: ``update_policy_weights_`` takes both to collector workers, each of which plays the rows of
@@ -111,13 +112,14 @@ class SelfPlayActor(TensorDictModuleBase):
         agents = td.get(g).batch_size  # [..., n_agents], whatever the observation's shape
         device = td.get((g, "observation")).device
         split = self._split_for(td, agents, device)
-        if split.mode == "current":  # nobody frozen here: the current policy, as without self-play
-            td = self.current(td)
-            td.set((g, "frozen"), split.flag.clone())
-            return td
         current_net, frozen_net = self.current_policy.network, self.frozen_policy.network
-        if split.mode == "frozen":  # every agent of these worlds plays the snapshot
-            td = frozen_net(td)  # its parameters need no gradient: nothing is recorded
+        if split.mode != "both":  # one network for all these worlds: the current one or the snapshot's
+            network, source = (
+                (current_net, "learner") if split.mode == "current" else (frozen_net, "snapshot")
+            )
+            td = network(td)  # the snapshot's parameters need no gradient: nothing is recorded
+            outputs = {k: td.get(k) for k in network.out_keys}
+            check_outputs(g, source, outputs, [td.get(k) for k in network.in_keys])
         else:
             # the raw modules on plain tensors: one gather of each input (as rows) into [mine, theirs]
             mine, theirs = [], []
@@ -130,6 +132,8 @@ class SelfPlayActor(TensorDictModuleBase):
             own, their = current_net.module(*mine), frozen_net.module(*theirs)
             own = own if isinstance(own, tuple) else (own,)
             their = their if isinstance(their, tuple) else (their,)
+            check_outputs(g, "learner", dict(zip(current_net.out_keys, own, strict=True)), mine)
+            check_outputs(g, "snapshot", dict(zip(frozen_net.out_keys, their, strict=True)), theirs)
             for key, mine_value, their_value in zip(current_net.out_keys, own, their, strict=True):
                 value = torch.cat([mine_value, their_value]).index_select(0, split.order)
                 td.set(key, value.view(*agents, *value.shape[1:]))

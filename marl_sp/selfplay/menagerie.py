@@ -5,9 +5,10 @@ cloned so that later training never changes them, and its metadata: a run-unique
 taken at, the mean reward that admitted it, and ratings where a sampler keeps them.
 
 On disk each snapshot's parameters live in their own folder in tensordict's memmap format, written once
-(through ``marl_sp.run.atomic_path``) and read back as tensors only (``marl_sp.run.read_tensors``: a folder
-is data, never unpickled); which snapshots are members is part of the trainer's checkpoint
-(``state_dict``), so a resumed run has exactly the menagerie it had at its last checkpoint.
+(through ``marl_sp.run.atomic_path``) and read back as tensors only (``read_snapshot``: a folder is data,
+never unpickled, read from inside the run dir only, its weights finite); which snapshots are members is
+part of the trainer's checkpoint (``state_dict``), so a resumed run has exactly the menagerie it had at its
+last checkpoint.
 
 ``CandidateArchive`` keeps every candidate the gate judged (``selfplay.keep_candidates``), with the policies
 it played against, in the same format, so that they can be evaluated again after the run.
@@ -21,10 +22,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
-from marl_sp.run import atomic_path, delete, inside, read_tensors
+from marl_sp.building import check_mapping, check_numbers, check_range, check_value
+from marl_sp.run import CheckpointError, atomic_path, delete, inside, read_tensors
 
 
 @dataclass
@@ -40,6 +43,40 @@ class Snapshot:
     def meta(self) -> dict[str, Any]:
         reward = None if self.reward is None or math.isnan(self.reward) else float(self.reward)
         return {"id": self.id, "iteration": self.iteration, "reward": reward, "ratings": dict(self.ratings)}
+
+
+def check_member(meta: Any, key: str) -> None:
+    """A snapshot's metadata as a checkpoint holds it (``Snapshot.meta``): a whole-number id and iteration
+    >= 0, a reward (a number, or null: not yet known), ratings of numbers by name; else a ValueError naming
+    the key."""
+    check_mapping(key, meta, ("id", "iteration", "reward"), ("ratings",))
+    for name in ("id", "iteration"):
+        check_value(f"{key}.{name}", meta[name], int)
+        check_range(f"{key}.{name}", meta[name], 0)
+    if meta["reward"] is not None:
+        check_numbers(f"{key}.reward", meta["reward"])
+    check_mapping(f"{key}.ratings", meta.get("ratings", {}))
+    check_numbers(f"{key}.ratings", meta.get("ratings", {}))
+
+
+def read_snapshot(
+    folder: Path, like: TensorDictBase | None, root: str | os.PathLike | None
+) -> TensorDictBase:
+    """A snapshot folder's tensors (``read_tensors``, from inside the run dir ``root`` only, of ``like``'s
+    fields, dtypes and shapes), refused (``CheckpointError`` naming the folder and the fields) where a
+    weight is not finite: a policy with one NaN weight plays NaN logits wherever it is drawn."""
+    params = read_tensors(folder, like=like, root=root)
+    bad = [
+        "/".join(k) if isinstance(k, tuple) else k
+        for k, v in params.items(include_nested=True, leaves_only=True)
+        if v.is_floating_point() and not bool(torch.isfinite(v).all())
+    ]
+    if bad:
+        raise CheckpointError(
+            f"snapshot folder {folder}: its weights {bad[:4]} hold non-finite numbers (NaN or infinite); "
+            "a policy's snapshot is finite"
+        )
+    return params
 
 
 class Menagerie:
@@ -118,9 +155,9 @@ class Menagerie:
 
     def read(self, meta: dict[str, Any]) -> Snapshot:
         """A snapshot from its folder and metadata (as ``Snapshot.meta`` gives it)."""
-        params = read_tensors(self._folder(meta["id"]), like=self.template).lock_()
+        params = read_snapshot(self._folder(meta["id"]), self.template, self.run_dir).lock_()
         reward = math.nan if meta["reward"] is None else float(meta["reward"])
-        return Snapshot(meta["id"], meta["iteration"], reward, params, dict(meta["ratings"]))
+        return Snapshot(meta["id"], meta["iteration"], reward, params, dict(meta.get("ratings", {})))
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -128,6 +165,23 @@ class Menagerie:
             "next_id": self.next_id,
             "members": [m.meta() for m in self.members],
         }
+
+    @staticmethod
+    def check_state(state: Any, key: str) -> None:
+        """A saved ``state_dict()`` before it is loaded: a capacity >= 1, a next id >= 0 and at most that
+        many members (``check_member``); else a ValueError naming the key."""
+        check_mapping(key, state, ("capacity", "next_id", "members"), ())
+        check_value(f"{key}.capacity", state["capacity"], int)
+        check_range(f"{key}.capacity", state["capacity"], 1)
+        check_value(f"{key}.next_id", state["next_id"], int)
+        check_range(f"{key}.next_id", state["next_id"], 0)
+        check_value(f"{key}.members", state["members"], list)
+        for i, meta in enumerate(state["members"]):
+            check_member(meta, f"{key}.members[{i}]")
+        if len(state["members"]) > state["capacity"]:
+            raise ValueError(
+                f"{key}.members: {len(state['members'])} members, more than its capacity {state['capacity']}"
+            )
 
     def load_state_dict(self, state: dict[str, Any], keep: set[int] | None = None) -> None:
         """Restore the members a checkpoint lists, reading their parameters from the snapshot folders.
@@ -137,6 +191,7 @@ class Menagerie:
         """
         if self.directory is None:
             raise RuntimeError("this menagerie has no directory to load snapshots from")
+        inside(self.run_dir, self.directory)  # a menagerie folder that is a link out: refused as a write's
         self.capacity, self.next_id = int(state["capacity"]), int(state["next_id"])
         self.members = [self.read(meta) for meta in state["members"]]
         self.collect_garbage(keep)
@@ -177,7 +232,7 @@ class CandidateArchive:
     def read(self, snapshot_id: int, like: TensorDictBase) -> TensorDictBase:
         """Candidate ``snapshot_id``'s match, checked field by field against ``like`` (group -> the
         parameters of that group's model)."""
-        return read_tensors(self.folder(snapshot_id), like=like, root=self.run_dir)
+        return read_snapshot(self.folder(snapshot_id), like, self.run_dir)
 
     def drop_from(self, snapshot_id: int) -> None:
         """Delete the folders of candidates ``snapshot_id`` and later: taken after the checkpoint a run

@@ -28,6 +28,8 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
+from marl_sp.building import check_bounds
+from marl_sp.envs import MAX_WORLDS, WORLDS_WHY
 from marl_sp.envs.tasks import REWARD_PER_AGENT
 from marl_sp.episodes import play
 
@@ -169,6 +171,7 @@ class EvaluationReward(GateReward):
         for key, value in (("episodes", episodes), ("worlds", worlds)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"selfplay.reward.{key}={value!r}: must be an integer >= 1")
+        check_bounds("selfplay.reward.worlds", worlds, 1, MAX_WORLDS, *WORLDS_WHY)
         self.episodes, self.worlds, self.seed = episodes, worlds, int(seed)
         self.env = None
 

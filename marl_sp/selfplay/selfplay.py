@@ -32,12 +32,12 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torch import nn
 
-from marl_sp.building import build
+from marl_sp.building import build, check_like, check_mapping, check_numbers, check_value
 from marl_sp.envs.tasks import REWARD_PER_AGENT
-from marl_sp.ppo import GroupPolicy, current_policy_steps
+from marl_sp.ppo import CollectingActor, GroupPolicy, current_policy_steps
 from marl_sp.run import RunDir, append_jsonl
 from marl_sp.selfplay.actor import SelfPlayActor
-from marl_sp.selfplay.menagerie import CandidateArchive, Menagerie, Snapshot
+from marl_sp.selfplay.menagerie import CandidateArchive, Menagerie, Snapshot, check_member
 from marl_sp.selfplay.rewards import RewardContext, reward_node
 
 
@@ -206,6 +206,23 @@ class SelfPlay:
             "gate_reward": self.reward.state_dict(),
             "generator": self.generator.get_state(),
         }
+
+    def check_state(self, state: Any, key: str) -> None:
+        """A saved ``state_dict()`` before it is loaded: the menagerie's (``Menagerie.check_state``), the
+        draw's metadata, a frozen mask of this run's worlds and agents, the gate reward's numbers and the
+        generator's state; else a ValueError naming the key."""
+        # gate_reward: absent from checkpoints of a version before selfplay.reward ("rewards" then)
+        check_mapping(key, state, ("menagerie", "sampled", "frozen", "restarted_from", "generator"))
+        self.menagerie.check_state(state["menagerie"], f"{key}.menagerie")
+        if state["sampled"] is not None:
+            check_member(state["sampled"], f"{key}.sampled")
+        if state["frozen"] is not None:
+            frozen = torch.zeros(self.num_envs, self.n_agents, dtype=torch.bool)
+            check_like(f"{key}.frozen", state["frozen"], frozen)
+        check_value(f"{key}.restarted_from", state["restarted_from"], int | None)
+        for name in ("gate_reward", "rewards"):
+            check_numbers(f"{key}.{name}", state.get(name, {}))
+        check_like(f"{key}.generator", state["generator"], self.generator.get_state())
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         sampled = state["sampled"]
@@ -409,7 +426,8 @@ def collection_policy(
     policies: Mapping[str, GroupPolicy], selfplay: Mapping[str, SelfPlay]
 ) -> TensorDictSequential:
     """The policy that collects: each group's actor (in ``policies``' order, the env's groups), a
-    self-playing group's ``SelfPlayActor`` in place of its own."""
+    self-playing group's ``SelfPlayActor`` in place of its own; each checks that the logits it samples from
+    are finite (``marl_sp.ppo.check_outputs``)."""
     stray = [g for g in selfplay if g not in policies]
     if stray:
         raise ValueError(f"self-playing groups {stray} have no policy; groups: {list(policies)}")
@@ -417,5 +435,5 @@ def collection_policy(
         if sp.actor.current_policy is not policies[group]:
             raise ValueError(f"group {group!r}'s SelfPlayActor wraps another policy than the one that learns")
     return TensorDictSequential(
-        *(selfplay[g].actor if g in selfplay else policy.actor for g, policy in policies.items())
+        *(selfplay[g].actor if g in selfplay else CollectingActor(g, p) for g, p in policies.items())
     )
