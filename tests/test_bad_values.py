@@ -351,23 +351,30 @@ def test_a_path_with_a_newline_is_one_line(command, tmp_path, key):
     assert list(tmp_path.iterdir()) == [], "nothing written"
 
 
-def test_a_read_only_run_dir_is_one_line(command):
+def test_a_read_only_run_dir_is_one_line(command, monkeypatch):
     # a folder every user can reach (tmp_path's parents are root's alone), its run dir read-only; root,
-    # whom modes do not stop, runs the command as nobody
+    # whom modes do not stop, trains in it as nobody (only that: the checkout, whose conf/ Hydra reads
+    # first, may be root's alone)
+    import marl_sp.train as train_module
+
     base = Path(tempfile.mkdtemp())
     try:
         base.chmod(0o755)
         run_dir = base / "run"
         run_dir.mkdir(mode=0o555)
         run_dir.chmod(0o555)
-        as_root = os.geteuid() == 0
-        if as_root:
-            os.seteuid(65534)
-        try:
-            code, stderr = command(*TINY, f"hydra.run.dir={run_dir}")
-        finally:
-            if as_root:
-                os.seteuid(0)
+        if os.geteuid() == 0:
+            real_train = train_module.train
+
+            def train_as_nobody(*args, **kwargs):
+                os.seteuid(65534)
+                try:
+                    return real_train(*args, **kwargs)
+                finally:
+                    os.seteuid(0)
+
+            monkeypatch.setattr(train_module, "train", train_as_nobody)
+        code, stderr = command(*TINY, f"hydra.run.dir={run_dir}")
         line = one_line(stderr)
         assert code == EXIT_REJECTED
         assert line.startswith(f"error: run dir {run_dir}: ") and "Permission denied" in line, line

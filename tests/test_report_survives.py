@@ -78,8 +78,8 @@ def summary_rows(out: Path) -> dict[tuple[str, str], dict[str, str]]:
     "column, cell",
     [
         pytest.param("env_steps", "nan", id="steps_nan"),
-        pytest.param(REWARD, "inf", id="reward_inf"),
-        # slow (make test at most 90 s): the same reading of a cell as the two above
+        # slow (make test at most 90 s): the same reading of a cell as the one above
+        pytest.param(REWARD, "inf", id="reward_inf", marks=pytest.mark.slow),
         pytest.param("env_steps", "inf", id="steps_inf", marks=pytest.mark.slow),
         pytest.param("env_steps", "", id="steps_empty", marks=pytest.mark.slow),
         pytest.param(ENDED, "inf", id="episodes_inf", marks=pytest.mark.slow),
@@ -123,6 +123,7 @@ def test_a_run_the_report_fails_on_is_left_out_and_named(tmp_path, capsys):
     assert_left_out(sweep, bad, capsys.readouterr().err, "KeyError: 'id'")
 
 
+@pytest.mark.slow  # make test <= 90 s; fast sibling: test_a_run_the_report_fails_on_is_left_out_and_named
 def test_a_run_whose_file_fails_to_read_is_left_out_and_named(tmp_path, capsys, monkeypatch):
     """Any error reading a run, not only a malformed file's: here the disk's, for one run's log."""
     import marl_sp.runs
