@@ -160,7 +160,8 @@ def test_a_log_swapped_with_a_link_while_training_loses_no_line_and_writes_nothi
 @pytest.mark.slow
 def test_the_report_folder_swapped_with_a_link_out_takes_no_figure_out(tmp_path, outside):
     """``<sweep>/report`` trades places with a link to a folder outside while the report writes its
-    figures and tables, run after run: nothing lands outside (a write that meets the link fails)."""
+    figures and tables, run after run: nothing lands outside (a write that meets the link fails, and so may
+    the output folder's write test, whose rename can meet the folder mid-swap)."""
     sweep = tmp_path / "sweep"
     for seed in (0, 1):
         train(compose_config(*TINY, f"seed={seed}", "total_env_steps=400"), sweep / f"seed={seed}")
@@ -173,8 +174,8 @@ def test_the_report_folder_swapped_with_a_link_out_takes_no_figure_out(tmp_path,
             try:
                 report_main([str(sweep), "--reps", "50"])
                 outcomes.append("written")
-            except LinkLeavesRunDir:
-                outcomes.append("refused")
+            except (LinkLeavesRunDir, SystemExit) as err:  # the link met, or the folder moved mid-rename
+                outcomes.append(f"refused: {err}")
     finally:
         swaps = swapper.stop()
     assert swaps > 100
