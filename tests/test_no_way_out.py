@@ -174,7 +174,7 @@ def test_the_report_folder_swapped_with_a_link_out_takes_no_figure_out(tmp_path,
             try:
                 report_main([str(sweep), "--reps", "50"])
                 outcomes.append("written")
-            except (LinkLeavesRunDir, SystemExit) as err:  # the link met, or the folder moved mid-rename
+            except (OSError, SystemExit) as err:  # the link met (LinkLeavesRunDir), or the folder mid-rename
                 outcomes.append(f"refused: {err}")
     finally:
         swaps = swapper.stop()
